@@ -1,0 +1,1 @@
+"""Building the built-in demo head from material installed packages ship."""

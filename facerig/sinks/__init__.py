@@ -1,0 +1,1 @@
+"""Outputs: each sink gets finished frames through its own bounded queue and never blocks the loop."""

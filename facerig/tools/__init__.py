@@ -1,0 +1,1 @@
+"""User-facing test tools behind `facerig send` and `facerig tap`."""
