@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import types
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
+
+import tomllib
 
 from facerig.errors import ConfigError
 
@@ -53,7 +54,7 @@ def _convert(value: Any, tp: Any, source: str, key: str) -> Any:
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(value) != len(args):
                 raise _err(source, key, f"expected {len(args)} values, got {len(value)}")
-            return tuple(_convert(v, a, source, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+            return tuple(_convert(v, a, source, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
         item = args[0] if args else Any
         out = [_convert(v, item, source, f"{key}[{i}]") for i, v in enumerate(value)]
         return tuple(out) if origin is tuple else out

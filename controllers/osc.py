@@ -1,0 +1,393 @@
+"""OSC control in (SPEC §4, §5): UDP, and TCP on the same port number.
+
+Transport and routing are apart, as python-osc's server and dispatcher are: :class:`OSCRouter` turns
+one message into an action from a table of address specs and knows nothing of sockets;
+:class:`OSCController` owns the sockets and hands each packet to :meth:`OSCController.handle_packet`,
+which tests can also call with bytes directly.
+
+A packet becomes at most one :class:`ControlEvent`, so a bundle applies atomically.  A bad message
+inside a bundle is dropped and counted and the bundle's other latent messages still apply: a sender that
+lists twenty axes keeps nineteen of them rather than losing all twenty to one typo.  With the option
+``bundle_timetags`` a bundle applies at its time tag (the control state schedules it; the receive thread
+never sleeps); nested bundles with different time tags then become one event per time tag.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import logging
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from facerig.control import ControlEvent
+from facerig.controller import Controller, ControllerContext, parse_host_port
+from facerig.errors import FacerigError
+from facerig.wire import control as wire_control
+from facerig.wire import osc as wire
+
+log = logging.getLogger(__name__)
+
+PREFIX = "facerig"
+#: Address families of SPEC §5 that later versions build; until then they count as unknown addresses.
+NOT_BUILT_YET = frozenset({"preset", "clip", "record", "source"})
+POLL_S = 0.2  # socket timeout: how soon loops notice ``stopping`` when no wake-up reaches them
+
+
+# -- routing -------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SetAxes:
+    axes: tuple[tuple[str, int, float], ...]
+
+
+@dataclass(frozen=True)
+class SetSmoothing:
+    time_constant: float
+
+
+@dataclass(frozen=True)
+class Reply:
+    address: str
+    args: tuple[Any, ...] = ()
+
+
+Action = SetAxes | SetSmoothing | Reply
+
+
+class RouteError(ValueError):
+    """A message that cannot be routed; ``reason`` is the counter name."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class RegionRoute:
+    """``/facerig/<region>/<suffix>``: values for axes ``first_axis...``; ``max_args`` None = latent size."""
+
+    first_axis: int
+    min_args: int
+    max_args: int | None
+
+
+REGION_ROUTES: Mapping[str, RegionRoute] = {
+    "xy": RegionRoute(0, 2, 2),
+    "x": RegionRoute(0, 1, 1),
+    "y": RegionRoute(1, 1, 1),
+    "z": RegionRoute(0, 1, None),
+}
+
+
+class OSCRouter:
+    """OSC address + arguments -> an :data:`Action`, or :class:`RouteError`.  No sockets here."""
+
+    def __init__(self, region_dims: Callable[[], Mapping[str, int]],
+                 status: Callable[[], Mapping[str, Any]]) -> None:
+        self._region_dims = region_dims
+        self._status = status
+        # /facerig/<name>: arguments are checked by the handler; ping and status ignore any.
+        self._globals: dict[str, Callable[[tuple[Any, ...]], Action]] = {
+            "smoothing": self._smoothing,
+            "ping": lambda args: Reply(f"/{PREFIX}/pong"),
+            "status": self._status_reply,
+        }
+        self._told_not_built: set[str] = set()
+
+    def route(self, address: str, args: tuple[Any, ...]) -> Action:
+        parts = address.split("/")
+        if len(parts) < 3 or parts[0] or parts[1] != PREFIX:
+            raise RouteError("unknown_address", address)
+        name = parts[2]
+        if len(parts) == 3 and name in self._globals:
+            return self._globals[name](args)
+        dims = self._region_dims()
+        if len(parts) == 4 and parts[3] in REGION_ROUTES and (name in dims or name not in NOT_BUILT_YET):
+            return self._region(name, REGION_ROUTES[parts[3]], args, dims)
+        if name in NOT_BUILT_YET:
+            if name not in self._told_not_built:
+                self._told_not_built.add(name)
+                log.info("osc: /%s/%s/... is not supported yet in this version; such messages are counted "
+                         "as unknown addresses", PREFIX, name)
+            raise RouteError("unknown_address", f"{address} (not supported yet)")
+        raise RouteError("unknown_address", address)
+
+    @staticmethod
+    def _region(region: str, spec: RegionRoute, args: tuple[Any, ...], dims: Mapping[str, int]) -> SetAxes:
+        if region not in dims:
+            raise RouteError("unknown_region", region)
+        if len(args) < spec.min_args or (spec.max_args is not None and len(args) > spec.max_args):
+            raise RouteError("wrong_arg_count", f"/{PREFIX}/{region}: got {len(args)} arguments")
+        try:
+            return SetAxes(wire_control.region_axes(region, args, dims, spec.first_axis))
+        except wire_control.ControlDecodeError as e:
+            raise RouteError(e.reason, e.detail) from None
+
+    @staticmethod
+    def _smoothing(args: tuple[Any, ...]) -> SetSmoothing:
+        if len(args) != 1:
+            raise RouteError("wrong_arg_count", f"/{PREFIX}/smoothing takes 1 argument, got {len(args)}")
+        try:
+            return SetSmoothing(wire_control.check_smoothing(args[0]))
+        except wire_control.ControlDecodeError as e:
+            raise RouteError(e.reason, e.detail) from None
+
+    def _status_reply(self, args: tuple[Any, ...]) -> Reply:
+        try:
+            text = json.dumps(self._status(), default=str)
+        except Exception as e:  # noqa: BLE001 - a broken status callable must not kill the receive loop
+            log.exception("osc: building /facerig/status failed")
+            text = json.dumps({"error": f"{type(e).__name__}: {e}"})
+        return Reply(f"/{PREFIX}/status", (text,))
+
+
+# -- transport -----------------------------------------------------------------------------------------
+class OSCController(Controller):
+    """OSC over UDP and TCP on one port; see the module docstring for bundles and time tags.
+
+    Options: ``bundle_timetags`` (False), ``bundle_max_ahead_s`` (60: later time tags are dropped as
+    ``timetag_too_far`` so a wrong clock cannot fill the schedule), ``tcp`` (True),
+    ``max_connections`` (16), ``max_packet`` (65536 bytes), ``rcvbuf`` (4 MiB).
+    """
+
+    name: ClassVar[str] = "osc"
+    flag: ClassVar[str] = "--osc"
+    default_endpoint: ClassVar[str] = "127.0.0.1:9000"
+    source: ClassVar[str] = "osc"
+
+    def __init__(self, endpoint: str | None, context: ControllerContext,
+                 options: Mapping[str, Any] | None = None) -> None:
+        super().__init__(endpoint or self.default_endpoint, context, options)
+        opts = self.options
+        self.bundle_timetags = bool(opts.get("bundle_timetags", False))
+        self.bundle_max_ahead_s = float(opts.get("bundle_max_ahead_s", 60.0))
+        self.tcp_enabled = bool(opts.get("tcp", True))
+        self.max_connections = int(opts.get("max_connections", 16))
+        self.max_packet = int(opts.get("max_packet", wire.MAX_PACKET))
+        self.rcvbuf = int(opts.get("rcvbuf", 4 << 20))
+        self.router = OSCRouter(lambda: self.context.target.region_dims, self.context.status)
+        self._udp: socket.socket | None = None
+        self._tcp: socket.socket | None = None
+        self._conns: dict[socket.socket, threading.Thread] = {}
+        self._conns_lock = threading.Lock()
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port), useful after binding port 0."""
+        if self._udp is None:
+            raise RuntimeError("osc controller is not started")
+        host, port = self._udp.getsockname()[:2]
+        return host, port
+
+    # -- packets (no sockets) ---------------------------------------------------------------------------
+    def handle_packet(self, data: bytes, reply: Callable[[bytes], None], now: float | None = None) -> None:
+        """Decode, route and apply one packet; replies go to ``reply`` as encoded OSC packets."""
+        self.count("received")
+        try:
+            messages = wire.decode_packet(data)
+        except wire.OSCDecodeError as e:
+            self.count_bad(e.reason, str(e))
+            return
+        self.count("messages", len(messages))
+        groups: dict[float | None, list[tuple[str, int, float]]] = {}
+        for msg in messages:
+            try:
+                action = self.router.route(msg.address, msg.args)
+            except RouteError as e:
+                self.count_bad(e.reason, e.detail)
+                continue
+            if isinstance(action, SetAxes):
+                groups.setdefault(msg.timetag if self.bundle_timetags else None, []).extend(action.axes)
+            elif isinstance(action, SetSmoothing):
+                self.context.target.set_smoothing(action.time_constant)
+            else:
+                self._reply(reply, action)
+        if not groups:
+            return
+        received = time.time() if now is None else now
+        for at, axes in groups.items():
+            if at is not None and at > received + self.bundle_max_ahead_s:
+                self.count_bad("timetag_too_far", f"bundle time tag is {at - received:.0f} s ahead")
+                continue
+            self.emit(ControlEvent(self.source, tuple(axes), received=received), at)
+
+    def _reply(self, reply: Callable[[bytes], None], action: Reply) -> None:
+        try:
+            reply(wire.encode_message(action.address, action.args))
+        except (OSError, ValueError) as e:
+            self.count("reply_failed")
+            log.debug("osc: reply %s failed: %s", action.address, e)
+        else:
+            self.count("replies")
+
+    # -- lifecycle -----------------------------------------------------------------------------------------
+    def _fail(self, what: str, host: str, port: int, err: str) -> FacerigError:
+        return FacerigError(f"osc: cannot {what} {host}:{port}: {err}; choose another address with "
+                            f"{self.flag} HOST:PORT (or {self.flag} none)")
+
+    def _open(self) -> None:
+        try:
+            host, port = parse_host_port(self.endpoint, self.flag)
+        except ValueError as e:
+            raise FacerigError(str(e)) from None
+        try:
+            info = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE)[0]
+        except socket.gaierror as e:
+            raise self._fail("resolve", host, port, str(e.strerror)) from None
+        family, sockaddr = info[0], info[4]
+        for attempt in range(8):  # port 0: UDP picks a port, TCP may find it taken; try another
+            udp = socket.socket(family, socket.SOCK_DGRAM)
+            try:
+                udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.rcvbuf)
+                udp.bind(sockaddr)
+            except OSError as e:
+                udp.close()
+                raise self._fail("bind UDP", host, port, e.strerror or str(e)) from None
+            udp.settimeout(POLL_S)
+            bound = (sockaddr[0], udp.getsockname()[1], *sockaddr[2:])
+            if not self.tcp_enabled:
+                break
+            tcp = socket.socket(family, socket.SOCK_STREAM)
+            try:
+                tcp.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                tcp.bind(bound)
+                tcp.listen(self.max_connections)
+            except OSError as e:
+                tcp.close()
+                udp.close()
+                if port == 0 and e.errno == errno.EADDRINUSE and attempt < 7:
+                    continue
+                raise self._fail("bind TCP", host, bound[1], e.strerror or str(e)) from None
+            tcp.settimeout(POLL_S)
+            self._tcp = tcp
+            break
+        self._udp = udp
+        log.info("osc: listening on %s:%d (UDP%s)", host, bound[1], " and TCP" if self._tcp else "")
+
+    def _extra_threads(self) -> list[Callable[[], None]]:
+        return [self._accept_loop] if self._tcp is not None else []
+
+    def _run(self) -> None:
+        sock = self._udp
+        assert sock is not None
+        while not self.stopping.is_set():
+            try:
+                data, peer = sock.recvfrom(self.max_packet)
+            except TimeoutError:
+                continue
+            except OSError as e:
+                if self.stopping.is_set() or sock.fileno() < 0:
+                    return
+                log.debug("osc: UDP receive error: %s", e)
+                continue
+            if self.stopping.is_set():
+                return
+            self.handle_packet(data, lambda b, peer=peer: sock.sendto(b, peer))
+
+    def _accept_loop(self) -> None:
+        lsock = self._tcp
+        assert lsock is not None
+        while not self.stopping.is_set():
+            try:
+                conn, peer = lsock.accept()
+            except TimeoutError:
+                continue
+            except OSError as e:
+                if self.stopping.is_set() or lsock.fileno() < 0:
+                    return
+                log.warning("osc: TCP accept failed: %s", e)
+                self.stopping.wait(POLL_S)  # e.g. out of file descriptors: do not spin
+                continue
+            if self.stopping.is_set():
+                conn.close()
+                return
+            with self._conns_lock:
+                if len(self._conns) >= self.max_connections:
+                    refused = True
+                else:
+                    refused = False
+                    t = threading.Thread(target=self._serve_connection, args=(conn,),
+                                         name=f"facerig-osc-tcp-{peer[1]}", daemon=True)
+                    self._conns[conn] = t
+            if refused:
+                conn.close()
+                self.count("tcp_refused")
+                log.warning("osc: refused a TCP connection from %s: %d connections already open",
+                            peer[0], self.max_connections)
+                continue
+            self.count("tcp_connections")
+            t.start()
+
+    def _serve_connection(self, conn: socket.socket) -> None:
+        """One TCP client: framing from its first byte, replies framed the same way."""
+        decoder = wire.StreamDecoder(max_packet=self.max_packet)
+        conn.settimeout(POLL_S)
+
+        def reply(packet: bytes) -> None:
+            conn.sendall(wire.frame(packet, decoder.framing or wire.LENGTH))
+
+        try:
+            while not self.stopping.is_set():
+                try:
+                    data = conn.recv(65536)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    return
+                if not data:
+                    return
+                try:
+                    packets = decoder.feed(data)
+                except wire.FramingError as e:
+                    self.count("received")
+                    self.count_bad(e.reason, f"{e}; closing the TCP connection")
+                    return
+                for reason, n in decoder.take_dropped().items():
+                    for _ in range(n):
+                        self.count("received")
+                        self.count_bad(reason, "bad SLIP frame")
+                for packet in packets:
+                    self.handle_packet(packet, reply)
+        finally:
+            with self._conns_lock:
+                self._conns.pop(conn, None)
+            conn.close()
+
+    def _wake(self) -> None:
+        # An empty datagram and a connection to ourselves end the blocking recvfrom and accept at once;
+        # where they cannot be sent, the sockets' timeouts end the loops soon anyway.
+        for sock, kind in ((self._udp, socket.SOCK_DGRAM), (self._tcp, socket.SOCK_STREAM)):
+            if sock is None:
+                continue
+            host, port = sock.getsockname()[:2]
+            loopback = {"0.0.0.0": "127.0.0.1", "::": "::1"}.get(host, host)
+            try:
+                with socket.socket(sock.family, kind) as s:
+                    s.settimeout(POLL_S)
+                    if kind == socket.SOCK_DGRAM:
+                        s.sendto(b"", (loopback, port))
+                    else:
+                        s.connect((loopback, port))
+            except OSError:
+                pass
+        with self._conns_lock:
+            conns = list(self._conns)
+        for conn in conns:
+            try:
+                conn.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+
+    def _close(self) -> None:
+        with self._conns_lock:
+            threads = list(self._conns.values())
+        for t in threads:
+            t.join(POLL_S * 2)
+        for sock in (self._udp, self._tcp):
+            if sock is not None:
+                sock.close()

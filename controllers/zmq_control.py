@@ -1,0 +1,146 @@
+"""ZeroMQ control in (SPEC §4, §5): a SUB and a PULL socket that take the same messages.
+
+One JSON object or msgpack map per single-part message; the format and its validation live in
+:mod:`facerig.wire.control`.  A message is applied whole or dropped whole (counted by reason).  pyzmq is
+imported inside methods so plugin discovery can import this module without it.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+from facerig.control import ControlEvent
+from facerig.controller import Controller, ControllerContext
+from facerig.errors import FacerigError
+from facerig.wire import control as wire
+
+log = logging.getLogger(__name__)
+
+POLL_MS = 100  # how soon the loop notices ``stopping``
+DRAIN_MAX = 256  # messages taken per wake-up before ``stopping`` is checked again
+
+
+class _ZMQControlController(Controller):
+    """Shared receive loop; subclasses name the socket type and set it up."""
+
+    socket_type: ClassVar[str]
+    default_endpoint: ClassVar[str]
+
+    def __init__(self, endpoint: str | None, context: ControllerContext,
+                 options: Mapping[str, Any] | None = None) -> None:
+        super().__init__(endpoint or self.default_endpoint, context, options)
+        self.max_message = int(self.options.get("max_message", wire.MAX_MESSAGE))
+        self._zctx: Any = None
+        self._sock: Any = None
+        self._bound = ""
+
+    @property
+    def address(self) -> str:
+        """The bound endpoint (with the real port when bound to ``:*`` or ``:0``)."""
+        if not self._bound:
+            raise RuntimeError(f"{self.name} controller is not started")
+        return self._bound
+
+    def _setup(self, sock: Any) -> None:
+        """Socket options before bind (e.g. the SUB subscription)."""
+
+    def _open(self) -> None:
+        import zmq
+
+        _check_tcp_port(self.endpoint, self.name, self.flag)
+        self._zctx = zmq.Context()
+        sock = self._zctx.socket(getattr(zmq, self.socket_type))
+        try:
+            sock.setsockopt(zmq.LINGER, 0)
+            # libzmq drops peers that send more than this, before we ever see the bytes.
+            sock.setsockopt(zmq.MAXMSGSIZE, self.max_message)
+            self._setup(sock)
+            sock.bind(self.endpoint)
+        except zmq.ZMQError as e:
+            sock.close(linger=0)
+            self._zctx.term()
+            self._zctx = None
+            raise FacerigError(f"{self.name}: cannot bind {self.endpoint!r}: {e.strerror}; choose another "
+                               f"endpoint with {self.flag} ENDPOINT (or {self.flag} none)") from None
+        self._sock = sock
+        last = sock.getsockopt(zmq.LAST_ENDPOINT)
+        self._bound = last.decode() if isinstance(last, bytes) else str(last)
+        log.info("%s: bound %s", self.name, self._bound)
+
+    def _run(self) -> None:
+        import zmq
+
+        sock = self._sock
+        while not self.stopping.is_set():
+            if not sock.poll(POLL_MS, zmq.POLLIN):
+                continue
+            for _ in range(DRAIN_MAX):
+                try:
+                    parts = sock.recv_multipart(zmq.NOBLOCK, copy=True)
+                except zmq.Again:
+                    break
+                except zmq.ZMQError as e:
+                    if self.stopping.is_set():
+                        return
+                    log.warning("%s: receive failed: %s", self.name, e)
+                    break
+                self.handle_message(parts)
+
+    def handle_message(self, parts: list[bytes]) -> None:
+        """Validate one ZeroMQ message (its frames) and apply it; bad ones are counted, not raised."""
+        self.count("received")
+        if len(parts) != 1:
+            self.count_bad("multipart", f"{len(parts)} frames; send one object per single-part message")
+            return
+        try:
+            msg = wire.decode_control(parts[0], self.context.target.region_dims, self.max_message)
+        except wire.ControlDecodeError as e:
+            self.count_bad(e.reason, e.detail)
+            return
+        if msg.smoothing is not None:
+            self.context.target.set_smoothing(msg.smoothing)
+        if msg.axes:
+            self.emit(ControlEvent(self.name, msg.axes, seq=msg.seq, t=msg.t))
+
+    def _close(self) -> None:
+        if self._sock is not None:
+            self._sock.close(linger=0)
+            self._sock = None
+        if self._zctx is not None:
+            self._zctx.term()
+            self._zctx = None
+
+
+def _check_tcp_port(endpoint: str, name: str, flag: str) -> None:
+    """libzmq silently wraps tcp ports above 65535; refuse them as the user meant something else."""
+    if not endpoint.startswith("tcp://"):
+        return
+    port = endpoint.rpartition(":")[2]
+    if port != "*" and not (port.isdigit() and int(port) <= 65535):
+        raise FacerigError(f"{name}: cannot bind {endpoint!r}: the port must be 0..65535 or *; "
+                           f"choose another endpoint with {flag} ENDPOINT (or {flag} none)")
+
+
+class ZMQSubController(_ZMQControlController):
+    """Binds a SUB socket subscribed to everything: many publishers can connect to it."""
+
+    name: ClassVar[str] = "zmq_sub"
+    flag: ClassVar[str] = "--zmq-in"
+    default_endpoint: ClassVar[str] = "tcp://127.0.0.1:5557"
+    socket_type: ClassVar[str] = "SUB"
+
+    def _setup(self, sock: Any) -> None:
+        import zmq
+
+        sock.setsockopt(zmq.SUBSCRIBE, b"")
+
+
+class ZMQPullController(_ZMQControlController):
+    """Binds a PULL socket: pushers connect and every message arrives (no slow-joiner loss)."""
+
+    name: ClassVar[str] = "zmq_pull"
+    flag: ClassVar[str] = "--zmq-pull"
+    default_endpoint: ClassVar[str] = "tcp://127.0.0.1:5558"
+    socket_type: ClassVar[str] = "PULL"

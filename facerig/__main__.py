@@ -1,0 +1,5 @@
+import sys
+
+from facerig.cli import main
+
+sys.exit(main())

@@ -1,0 +1,147 @@
+"""``facerig tap``: subscribe to the frame or mesh stream, save PNG or OBJ, print rate and latency.
+
+Latency is the control-to-frame time: for each frame whose ``control_seq`` differs from the previous
+frame's, the receive time minus ``control_t`` (the control message's own ``t``, else when facerig
+received it).  Both ends use this machine's clock, so it is meaningful on one host.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from facerig.errors import FacerigError
+from facerig.wire import stream
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TapResult:
+    frames: int = 0
+    missed: int = 0  # gaps in seq
+    bad: int = 0  # messages that did not follow the stream format
+    elapsed_s: float = 0.0
+    latencies_ms: list[float] = field(default_factory=list)
+    saved: list[Path] = field(default_factory=list)
+
+    @property
+    def fps(self) -> float:
+        return (self.frames - 1) / self.elapsed_s if self.frames > 1 and self.elapsed_s > 0 else 0.0
+
+    def summary(self) -> str:
+        lat = (f"latency p50 {np.percentile(self.latencies_ms, 50):.1f} ms, "
+               f"p99 {np.percentile(self.latencies_ms, 99):.1f} ms ({len(self.latencies_ms)} control changes)"
+               if self.latencies_ms else "latency - (no control change seen)")
+        return f"{self.frames} frames, {self.fps:.1f} fps, {lat}, missed {self.missed}, bad {self.bad}"
+
+
+def write_obj(path: Path, vertices: np.ndarray, triangles: np.ndarray, uvs: np.ndarray) -> None:
+    """An OBJ with positions and UVs (one UV per vertex, so face lines use the same index twice)."""
+    lines = ["# facerig mesh"]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
+    lines += [f"vt {u:.6f} {v:.6f}" for u, v in uvs]
+    lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in triangles]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def tap(
+    endpoint: str = "tcp://127.0.0.1:5556",
+    topic: str = "frame",
+    frames: int | None = None,
+    out: Path | None = None,
+    timeout: float = 10.0,
+    report: Callable[[str], None] | None = None,
+    stop: Callable[[], bool] = lambda: False,
+) -> TapResult:
+    """Receive ``frames`` messages of ``topic`` (forever when None); raise FacerigError on a silent stream."""
+    import zmq
+    from PIL import Image
+
+    if topic not in ("frame", "mesh"):
+        raise FacerigError(f"--topic must be frame or mesh, not {topic!r}")
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    ctx = zmq.Context.instance()
+    sock = ctx.socket(zmq.SUB)
+    sock.setsockopt(zmq.RCVHWM, 64)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.SUBSCRIBE, topic.encode())
+    if topic == "mesh" and out is not None:
+        sock.setsockopt(zmq.SUBSCRIBE, stream.TOPOLOGY)
+    try:
+        sock.connect(endpoint)
+    except zmq.ZMQError as exc:
+        sock.close(0)
+        raise FacerigError(f"cannot connect to {endpoint}: {exc}") from None
+    res = TapResult()
+    topology: stream.Message | None = None
+    pending_meshes: list[stream.Message] = []
+    last_seq = last_control = None
+    start = last_report = time.monotonic()
+    first_at = None
+    count_at_report = 0
+    try:
+        while frames is None or res.frames < frames:
+            if stop():
+                break
+            if not sock.poll(100):
+                if first_at is None and time.monotonic() - start > timeout:
+                    raise FacerigError(f"no {topic} from {endpoint} within {timeout:g} s (is facerig serve running?)")
+                continue
+            parts = sock.recv_multipart(copy=True)
+            received = time.time()
+            try:
+                msg = stream.decode(parts)
+            except stream.WireError as exc:
+                res.bad += 1
+                log.warning("bad message: %s", exc)
+                continue
+            if msg.topic == stream.TOPOLOGY:
+                topology = msg
+                for m in pending_meshes:
+                    res.saved.append(_save(m, out, topology, Image))
+                pending_meshes.clear()
+                continue
+            h = msg.header
+            now = time.monotonic()
+            first_at = first_at or now
+            if last_seq is not None and h["seq"] > last_seq + 1:
+                res.missed += h["seq"] - last_seq - 1
+            last_seq = h["seq"]
+            if last_control is not None and h["control_seq"] != last_control:
+                res.latencies_ms.append(max(0.0, received - h["control_t"]) * 1e3)
+            last_control = h["control_seq"]
+            res.frames += 1
+            res.elapsed_s = now - first_at
+            if out is not None:
+                if msg.topic == stream.MESH and topology is None:
+                    pending_meshes.append(msg)
+                else:
+                    res.saved.append(_save(msg, out, topology, Image))
+            if report is not None and now - last_report >= 1.0:
+                rate = (res.frames - count_at_report) / (now - last_report)
+                lat = f"{res.latencies_ms[-1]:.1f} ms" if res.latencies_ms else "-"
+                report(f"tap: {rate:.1f} fps, last latency {lat}, missed {res.missed}")
+                last_report, count_at_report = now, res.frames
+    finally:
+        sock.close(0)
+    if pending_meshes:
+        log.warning("%d meshes not saved: no topology message arrived", len(pending_meshes))
+    return res
+
+
+def _save(msg: stream.Message, out: Path | None, topology: stream.Message | None, Image) -> Path:
+    seq = msg.header["seq"]
+    if msg.topic == stream.FRAME:
+        path = out / f"frame_{seq:06d}.png"
+        Image.fromarray(np.ascontiguousarray(msg.pixels[..., :3])).save(path)
+    else:
+        path = out / f"mesh_{seq:06d}.obj"
+        write_obj(path, msg.vertices, topology.triangles, topology.uvs)
+    return path

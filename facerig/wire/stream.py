@@ -1,0 +1,133 @@
+"""The frame and mesh stream (SPEC §5b), defined once for the ZeroMQ sink and ``facerig tap``.
+
+Multipart messages ``[topic, header, payload...]``; the header is UTF-8 JSON with ``"v": 1``; binary
+numbers are little-endian.  Topics: ``frame`` (pixels), ``mesh`` (V x 3 float32 vertices) and
+``topology`` (triangles T x 3 int32 and UVs V x 2 float32, sent at start and every few seconds).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+VERSION = 1
+FRAME = b"frame"
+MESH = b"mesh"
+TOPOLOGY = b"topology"
+TOPICS = (FRAME, MESH, TOPOLOGY)
+PIXEL_FORMATS = {"rgb8": 3, "rgba8": 4}
+
+
+class WireError(ValueError):
+    """A message that does not follow the stream format."""
+
+
+def _header(fields: Mapping[str, Any]) -> bytes:
+    return json.dumps({"v": VERSION, **fields}, separators=(",", ":")).encode()
+
+
+def _latents(latents: Mapping[str, Sequence[float]]) -> dict[str, list[float]]:
+    return {k: [float(x) for x in v] for k, v in latents.items()}
+
+
+def encode_frame(
+    pixels: np.ndarray,
+    seq: int,
+    t: float,
+    latents: Mapping[str, Sequence[float]],
+    control_seq: int,
+    control_t: float,
+) -> list[bytes | memoryview]:
+    """(H, W, 3|4) uint8 pixels, top row first -> multipart ``frame`` message (no copy of the pixels)."""
+    if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] not in (3, 4):
+        raise WireError(f"frame pixels must be (H, W, 3|4) uint8, got {pixels.dtype} {pixels.shape}")
+    h, w, c = pixels.shape
+    header = _header({
+        "seq": int(seq), "t": float(t), "width": int(w), "height": int(h),
+        "format": "rgb8" if c == 3 else "rgba8", "latents": _latents(latents),
+        "control_seq": int(control_seq), "control_t": float(control_t),
+    })
+    return [FRAME, header, memoryview(np.ascontiguousarray(pixels)).cast("B")]
+
+
+def encode_mesh(
+    vertices: np.ndarray,
+    seq: int,
+    t: float,
+    latents: Mapping[str, Sequence[float]],
+    control_seq: int,
+    control_t: float,
+) -> list[bytes | memoryview]:
+    """(V, 3) vertices -> multipart ``mesh`` message, float32 little-endian."""
+    v = np.ascontiguousarray(vertices, dtype="<f4")
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise WireError(f"mesh vertices must be (V, 3), got {v.shape}")
+    header = _header({
+        "seq": int(seq), "t": float(t), "vertex_count": int(len(v)), "dtype": "float32",
+        "latents": _latents(latents), "control_seq": int(control_seq), "control_t": float(control_t),
+    })
+    return [MESH, header, memoryview(v).cast("B")]
+
+
+def encode_topology(triangles: np.ndarray, uvs: np.ndarray) -> list[bytes | memoryview]:
+    tri = np.ascontiguousarray(triangles, dtype="<i4")
+    uv = np.ascontiguousarray(uvs, dtype="<f4")
+    header = _header({"vertex_count": int(len(uv)), "triangle_count": int(len(tri))})
+    return [TOPOLOGY, header, memoryview(tri).cast("B"), memoryview(uv).cast("B")]
+
+
+@dataclass(frozen=True, eq=False)
+class Message:
+    """A decoded stream message: its topic, header and the arrays its payload holds."""
+
+    topic: bytes
+    header: dict[str, Any]
+    pixels: np.ndarray | None = None  # frame: (H, W, C) uint8
+    vertices: np.ndarray | None = None  # mesh: (V, 3) float32
+    triangles: np.ndarray | None = None  # topology: (T, 3) int32
+    uvs: np.ndarray | None = None  # topology: (V, 2) float32
+
+
+def decode(parts: Sequence[bytes]) -> Message:
+    """Multipart message -> :class:`Message`; WireError for anything that does not follow the format."""
+    if len(parts) < 2:
+        raise WireError(f"expected at least 2 parts, got {len(parts)}")
+    topic = bytes(parts[0])
+    if topic not in TOPICS:
+        raise WireError(f"unknown topic {topic!r}")
+    try:
+        header = json.loads(bytes(parts[1]).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise WireError(f"header is not UTF-8 JSON: {exc}") from None
+    if not isinstance(header, dict) or header.get("v") != VERSION:
+        raise WireError(f"header must be an object with v={VERSION}")
+    try:
+        if topic == FRAME:
+            fmt = header["format"]
+            if fmt not in PIXEL_FORMATS:
+                raise WireError(f"frame format {fmt!r} is not decoded here (known: rgb8, rgba8)")
+            h, w, c = int(header["height"]), int(header["width"]), PIXEL_FORMATS[fmt]
+            data = bytes(parts[2]) if len(parts) == 3 else b""
+            if len(data) != h * w * c:
+                raise WireError(f"frame payload is {len(data)} bytes, header says {w}x{h}x{c}")
+            return Message(topic, header, pixels=np.frombuffer(data, np.uint8).reshape(h, w, c))
+        if topic == MESH:
+            n = int(header["vertex_count"])
+            data = bytes(parts[2]) if len(parts) == 3 else b""
+            if header.get("dtype") != "float32" or len(data) != n * 12:
+                raise WireError(f"mesh payload is {len(data)} bytes, header says {n} float32 vertices")
+            return Message(topic, header, vertices=np.frombuffer(data, "<f4").reshape(n, 3))
+        n, m = int(header["vertex_count"]), int(header["triangle_count"])
+        if len(parts) != 4 or len(parts[2]) != m * 12 or len(parts[3]) != n * 8:
+            raise WireError("topology parts do not match vertex_count / triangle_count")
+        tri = np.frombuffer(bytes(parts[2]), "<i4").reshape(m, 3)
+        uv = np.frombuffer(bytes(parts[3]), "<f4").reshape(n, 2)
+        return Message(topic, header, triangles=tri, uvs=uv)
+    except (KeyError, TypeError, ValueError) as exc:
+        if isinstance(exc, WireError):
+            raise
+        raise WireError(f"bad {topic.decode()} header: {exc!r}") from None

@@ -1,0 +1,191 @@
+"""End to end over real sockets: `facerig serve` in a subprocess, OSC over UDP on 127.0.0.1, a real EGL
+context, and a real ZeroMQ subscriber (`facerig tap`'s code).  Checks the issue's "done when" items:
+moving a region's latent changes the pixels inside that region and leaves the rest of the face alone;
+--frames N exits 0; SIGTERM stops the server quickly and without a traceback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import free_port
+
+from facerig.head import demo_head_path, load_head
+from facerig.render import look_at, perspective
+from facerig.tools.send import send
+from facerig.tools.tap import tap
+
+pytestmark = pytest.mark.gl
+
+
+def start_server(head: Path, *extra: str) -> tuple[subprocess.Popen, int, str]:
+    osc = free_port()
+    pub = f"tcp://127.0.0.1:{free_port()}"
+    cmd = [sys.executable, "-m", "facerig", "serve", "--head", str(head), "--osc", f"127.0.0.1:{osc}",
+           "--zmq-out", pub, "--zmq-in", "none", "--zmq-pull", "none", *extra]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc, osc, pub
+
+
+def stop_server(proc: subprocess.Popen) -> tuple[int, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+    return proc.returncode, err
+
+
+
+
+def frame_after(pub: str, osc: int, address: str, *args: str, frames: int = 12) -> np.ndarray:
+    """Send one OSC message and return a frame rendered once smoothing has landed."""
+    send(address, list(args), to=f"127.0.0.1:{osc}")
+    import zmq
+
+    from facerig.wire import stream
+
+    ctx = zmq.Context.instance()
+    sock = ctx.socket(zmq.SUB)
+    sock.setsockopt(zmq.SUBSCRIBE, b"frame")
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(pub)
+    try:
+        pixels = None
+        deadline = time.time() + 20
+        got = 0
+        while got < frames and time.time() < deadline:
+            if sock.poll(200):
+                msg = stream.decode(sock.recv_multipart())
+                pixels, got = msg.pixels.copy(), got + 1
+        assert pixels is not None, "no frames arrived"
+        return pixels
+    finally:
+        sock.close(0)
+
+
+def region_screen_mask(head, name: str, size: tuple[int, int], dilate: int = 4) -> np.ndarray:
+    """Pixels the region can touch: the bounding box of its vertices and their one-ring neighbours."""
+    idx = set(head.region_vertices[name].tolist())
+    ring = set(idx)
+    for tri in head.triangles:
+        if idx.intersection(tri.tolist()):
+            ring.update(tri.tolist())
+    cam = head.spec.camera
+    w, h = size
+    view = look_at(np.array(cam.position), np.array(cam.target), np.array(cam.up))
+    proj = perspective(cam.fov_y_deg, w / h, cam.near, cam.far)
+    pts = np.c_[head.vertices[sorted(ring)], np.ones(len(ring))] @ (proj @ view).T
+    ndc = pts[:, :2] / pts[:, 3:4]
+    px = (ndc[:, 0] + 1) / 2 * w
+    py = (1 - ndc[:, 1]) / 2 * h
+    mask = np.zeros((h, w), bool)
+    x0, x1 = int(max(px.min() - dilate, 0)), int(min(px.max() + dilate + 1, w))
+    y0, y1 = int(max(py.min() - dilate, 0)), int(min(py.max() + dilate + 1, h))
+    mask[y0:y1, x0:x1] = True
+    return mask
+
+
+@pytest.fixture(scope="module")
+def demo_server():
+    head = demo_head_path()
+    proc, osc, pub = start_server(head)
+    try:
+        # First frame: the server must be up and streaming.
+        res = tap(pub, "frame", frames=1, timeout=30)
+        assert res.frames == 1
+        yield load_head(head), osc, pub, proc
+    finally:
+        code, err = stop_server(proc)
+        assert code == 0, err
+        assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("region", ["eyes", "mouth"])
+def test_latent_changes_only_its_region(demo_server, region):
+    head, osc, pub, proc = demo_server
+    other = "mouth" if region == "eyes" else "eyes"
+    frame_after(pub, osc, f"/facerig/{other}/xy", "0", "0")
+    a = frame_after(pub, osc, f"/facerig/{region}/xy", "-3", "-3").astype(np.int16)
+    b = frame_after(pub, osc, f"/facerig/{region}/xy", "3", "3").astype(np.int16)
+    frame_after(pub, osc, f"/facerig/{region}/xy", "0", "0")
+    diff = np.abs(a - b).max(-1)
+    mask = region_screen_mask(head, region, (a.shape[1], a.shape[0]))
+    face = (np.abs(a - a[0, 0]).sum(-1) > 0) | (np.abs(b - b[0, 0]).sum(-1) > 0)  # not background
+    inside = diff[mask & face]
+    outside = diff[~mask & face]
+    assert inside.mean() > 8, f"{region}: the region barely changed (mean {inside.mean():.2f})"
+    assert (inside > 30).sum() > 200, f"{region}: too few pixels changed visibly"
+    assert outside.size > 1000
+    assert (outside > 3).mean() < 0.002, f"{region}: {(outside > 3).sum()} pixels changed outside the region"
+
+
+def test_bad_osc_is_counted_and_the_server_keeps_serving(demo_server):
+    head, osc, pub, proc = demo_server
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for payload in (b"garbage", b"/facerig/eyes/xy\x00\x00\x00\x00,ff\x00", b"\x00" * 3):
+            s.sendto(payload, ("127.0.0.1", osc))
+    send("/facerig/eyes/xy", ["nan", "1"], to=f"127.0.0.1:{osc}")  # a string where a float goes
+    send("/facerig/nose/xy", ["1", "1"], to=f"127.0.0.1:{osc}")
+    reply = send("/facerig/ping", [], to=f"127.0.0.1:{osc}", timeout=2.0)
+    assert reply is not None and reply[0] == "/facerig/pong"
+    reply = send("/facerig/status", [], to=f"127.0.0.1:{osc}", timeout=2.0)
+    import json
+
+    status = json.loads(reply[1][0])
+    assert status["sources"]["osc"]["bad"] >= 5
+    assert status["frames"] > 0
+    assert proc.poll() is None
+
+
+def test_frames_n_exits_zero(tmp_path):
+    proc, _, _ = start_server(demo_head_path(), "--frames", "20")
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
+    assert "rendered 20 frames" in err
+
+
+def test_sigterm_stops_quickly_without_traceback():
+    proc, _, pub = start_server(demo_head_path())
+    try:
+        assert tap(pub, "frame", frames=2, timeout=30).frames == 2
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+        elapsed = time.monotonic() - t0
+    finally:
+        code, err = stop_server(proc)
+    assert code == 0, err
+    assert "Traceback" not in err
+    assert elapsed < 1.0, f"shutdown took {elapsed:.2f} s"
+
+
+def test_bad_flags_are_one_line_errors(tmp_path):
+    env = dict(os.environ)
+    for args, needle in [
+        (["serve", "--vmc", "127.0.0.1:39539"], "not built in this version"),
+        (["serve", "--size", "big"], "expected WIDTHxHEIGHT"),
+        (["serve", "--head", str(tmp_path)], "head.toml: no such file"),
+        (["serve", "--frames", "-1"], "positive integer"),
+        (["serve", "--config", str(tmp_path / "nope.toml")], "nope.toml: no such file"),
+        (["send", "eyes", "1"], "/"),
+        (["tap", "tcp://127.0.0.1:1", "--frames", "1", "--timeout", "0.3"], "no frame from"),
+    ]:
+        res = subprocess.run([sys.executable, "-m", "facerig", *args], capture_output=True, text=True,
+                             env=env, timeout=60)
+        assert res.returncode != 0, args
+        lines = [line for line in res.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1, (args, res.stderr)
+        assert needle in lines[0], (args, lines)
+        assert "Traceback" not in res.stderr
