@@ -139,11 +139,18 @@ class OSCRouter:
 
     def _status_reply(self, args: tuple[Any, ...]) -> Reply:
         try:
-            text = json.dumps(self._status(), default=str)
+            text = json.dumps(self._status(), default=_json_default)
         except Exception as e:  # noqa: BLE001 - a broken status callable must not kill the receive loop
             log.exception("osc: building /facerig/status failed")
             text = json.dumps({"error": f"{type(e).__name__}: {e}"})
         return Reply(f"/{PREFIX}/status", (text,))
+
+
+def _json_default(value: Any) -> Any:
+    """numpy scalars and arrays (from the runtime's status) as plain numbers; anything else as text."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    return str(value)
 
 
 # -- transport -----------------------------------------------------------------------------------------

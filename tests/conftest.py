@@ -7,33 +7,27 @@ has a known, local effect.  Real data from ../shared is used only by tests marke
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from helpers import free_port
+
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    """A port free for both UDP and TCP on 127.0.0.1 (OSC binds both)."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
-            t.bind(("127.0.0.1", 0))
-            port = t.getsockname()[1]
-            try:
-                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-                    u.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError("no free port")
 
 
 def make_synthetic_head(root: Path, tex: int = 128, grid: int = 24) -> Path:
     """Write a synthetic head folder; returns it.  Regions: eyes (upper band), mouth (lower box)."""
-    from facerig.head import CameraSpec, HeadSpec, MeshSpec, RegionSpec, TextureSpec, save_head, vertices_in_roi
+    from facerig.head import (
+        CameraSpec,
+        HeadSpec,
+        MeshSpec,
+        RegionSpec,
+        TextureSpec,
+        save_head,
+        vertices_in_roi,
+    )
     from facerig_plugins.pca import PCARegionModel
 
     u, v = np.meshgrid(np.linspace(0, 1, grid), np.linspace(0, 1, grid))
@@ -85,6 +79,12 @@ def make_synthetic_head(root: Path, tex: int = 128, grid: int = 24) -> Path:
     )
     save_head(root, spec, texture, vertices, triangles, uvs)
     return root
+
+
+@pytest.fixture(name="free_port")
+def free_port_fixture():
+    """The :func:`free_port` function (importlib import mode: tests cannot import conftest)."""
+    return free_port
 
 
 @pytest.fixture(scope="session")

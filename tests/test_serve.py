@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import free_port
 
 from facerig.head import demo_head_path, load_head
 from facerig.render import look_at, perspective
 from facerig.tools.send import send
 from facerig.tools.tap import tap
+from helpers import free_port
 
 pytestmark = pytest.mark.gl
 

@@ -95,13 +95,14 @@ def region_axes(region: str, values: Sequence[Any], region_dims: Mapping[str, in
 
 # -- decoding ------------------------------------------------------------------------------------------
 def decode_object(data: bytes, max_size: int = MAX_MESSAGE) -> Mapping[str, Any]:
-    """Bytes -> the object, JSON when it starts with '{' (after whitespace), else msgpack."""
+    """Bytes -> the object: JSON when it starts with '{' (after whitespace), else msgpack."""
     if len(data) > max_size:
         raise ControlDecodeError("oversize", f"{len(data)} bytes exceeds the {max_size}-byte limit")
     if not data:
         raise ControlDecodeError("malformed", "empty message")
     try:
-        if data.lstrip(b" \t\r\n")[:1] == b"{":
+        # '[' too, so a JSON array is reported as "not_object"; no valid msgpack map starts with either.
+        if data.lstrip(b" \t\r\n")[:1] in (b"{", b"["):
             obj = json.loads(data)
         else:
             obj = msgpack.unpackb(data, raw=False, strict_map_key=True)

@@ -187,7 +187,42 @@ def _decode_message(data: bytes, timetag: float | None) -> Message:
         msg = osc_message.OscMessage(data)
     except osc_message.ParseError as e:
         raise OSCDecodeError(f"malformed OSC message: {e}") from e
+    if tags_start < len(data):
+        # python-osc zero-pads a truncated trailing float (a Reaktor quirk): check the exact length.
+        tag_string_size = _pad4(data.index(b"\x00", tags_start) - tags_start + 1)
+        expected = tags_start + tag_string_size + _args_size(tags.decode("latin-1"), msg.params)
+        if expected != len(data):
+            raise OSCDecodeError(f"OSC message is {len(data)} bytes, its type tags say {expected}")
     return Message(msg.address, tuple(msg.params), timetag)
+
+
+_FIXED_SIZES = {"i": 4, "f": 4, "r": 4, "m": 4, "h": 8, "d": 8, "t": 8, "T": 0, "F": 0, "N": 0}
+
+
+def _pad4(n: int) -> int:
+    return (n + 3) & ~3
+
+
+def _args_size(tags: str, params: list[Any]) -> int:
+    values: list[Any] = []
+    stack = [iter(params)]
+    while stack:  # flatten arrays in order, matching the tags without '[' and ']'
+        for v in stack[-1]:
+            if isinstance(v, list):
+                stack.append(iter(v))
+                break
+            values.append(v)
+        else:
+            stack.pop()
+    size = 0
+    for tag, value in zip((t for t in tags if t not in "[]"), values, strict=True):
+        if tag == "s":
+            size += _pad4(len(value.encode("utf-8")) + 1)
+        elif tag == "b":
+            size += 4 + _pad4(len(value))
+        else:
+            size += _FIXED_SIZES[tag]
+    return size
 
 
 # -- TCP framing ---------------------------------------------------------------------------------------

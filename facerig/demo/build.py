@@ -1,0 +1,819 @@
+"""Build the built-in demo head from material that installed packages ship, nothing downloaded.
+
+The portrait is ``skimage.data.astronaut()`` (public domain); MediaPipe's offline FaceMesh gives its 478
+landmarks, and the topology is derived from FaceMesh's tessellation edge set.  Everything else (the UV
+layout, the texture, the two regions and their PCA models) is computed here.
+
+How the region models get their training data -- a "virtual capture", standing in for the paper's
+multi-view capture (§4):
+
+1. Each expression moves landmarks with smooth displacement fields (harmonic on the mesh graph): the
+   upper lids come down onto the lower lids, the jaw drops, the mouth corners move.
+2. The photo is warped with the moved mesh, and what a warp cannot show is painted in: the eyeballs
+   (sclera, and the iris shifted for gaze) show through the moved lid opening, the mouth cavity (dark,
+   a hint of the lower teeth) through the moved inner lips.
+3. That frame's texture is extracted through a coarser proxy geometry -- the neutral mesh plus a damped,
+   smoothed share of the displacement -- so the rest of the motion lands in the texture, as the paper's
+   dynamic textures do.  The region's vertices are the proxy's.
+
+Latent meaning (axes aligned with the capture's parameters by an orthogonal rotation, which keeps the
+latents whitened):
+
+- ``eyes``: x is gaze, + towards the image's right (the viewer's right); y is openness, + wider open,
+  - closing (about -2 is shut).
+- ``mouth``: x is smile, + wider smile, - relaxed and narrower; y is opening, + jaw open (dark mouth
+  cavity), - lips closed over the teeth.
+
+Latent 0 is the average of the captured expressions, close to the photo's own smiling face.
+
+The mesh's deformation basis holds the leading PCA modes of all synthesised whole-mesh (proxy)
+deformations, each scaled to one standard deviation over the synthesised frames.
+
+Rebuild with ``python -m facerig.demo.build --out DIR [--size N] [--grid N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from facerig.head import CameraSpec, HeadSpec, MeshSpec, RegionSpec, TextureSpec, save_head, vertices_in_roi
+
+# -- FaceMesh landmark indices ------------------------------------------------------------------------
+# Lid margins of each eye, upper and lower, both running from one corner to the other.
+EYE_CHAINS = (
+    ((33, 246, 161, 160, 159, 158, 157, 173, 133), (33, 7, 163, 144, 145, 153, 154, 155, 133)),
+    ((263, 466, 388, 387, 386, 385, 384, 398, 362), (263, 249, 390, 373, 374, 380, 381, 382, 362)),
+)
+IRIS = ((468, (469, 471)), (473, (474, 476)))  # iris centre and its left/right edge points, per eye
+# Inner and outer lip contours, upper and lower, from the left mouth corner to the right one.
+INNER_UPPER = (78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308)
+INNER_LOWER = (78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308)
+OUTER_UPPER = (61, 185, 40, 39, 37, 0, 267, 269, 270, 409, 291)
+OUTER_LOWER = (61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291)
+MESH_VERTICES = 468  # the iris landmarks are used for the eyes' painting, not as mesh vertices
+
+INTER_PUPIL_MM = 63.0  # an adult's typical pupil distance sets the scale of the photo
+UV_MARGIN = 0.03
+SKIN_FALLBACK = np.array([0.80, 0.62, 0.52])
+
+# -- the virtual capture's settings (image pixels of the 512 x 512 photo unless noted) -----------------
+EYE_MEET = 0.25  # closed lids meet a quarter of the way up from the lower lid
+EYE_WIDEN = 0.30  # "wide open" raises the lids by this share of the closing travel
+GAZE_SHARE = 0.65  # the iris moves this share of its free play between the eye corners
+JAW_DROP_PX = 9.0  # lower lip travel at full opening (~13 mm)
+LIPS_MEET = 0.65  # closing lips meet this far down the inner-lip gap
+SMILE_PX = (3.2, -1.8)  # corner travel (outwards, up) at full smile
+RELAX_PX = (-2.6, 1.4)  # corner travel (outwards, down) at full relax
+PROXY_SHARE = {"eyes": 0.5, "mouth": 0.6}  # share of the motion the proxy geometry carries
+SAMPLE_POWER = 1.5  # grid values |u|^p: more frames near the neutral face, as in real footage
+BASIS_MODES = 6
+
+
+@dataclass(frozen=True)
+class Face:
+    """The photo and its face: landmarks in pixels (x right, y down, z FaceMesh's: away from camera)."""
+
+    photo: np.ndarray  # (H, W, 3) float64 in [0, 1]
+    landmarks: np.ndarray  # (478, 3) float64
+    triangles: np.ndarray  # (T, 3) int32, counter-clockwise seen from the camera
+    mm_per_px: float
+    centre: np.ndarray  # (3,) pixel-space point that becomes the mesh origin
+
+    @property
+    def xy(self) -> np.ndarray:
+        return self.landmarks[:MESH_VERTICES, :2]
+
+    def to_mesh(self, points_px: np.ndarray) -> np.ndarray:
+        """Pixel-space points -> mesh millimetres: x right, y up, z towards the camera."""
+        return self.delta_to_mesh(np.asarray(points_px, dtype=np.float64) - self.centre)
+
+    def delta_to_mesh(self, delta_px: np.ndarray) -> np.ndarray:
+        return np.asarray(delta_px, dtype=np.float64) * np.array([1.0, -1.0, -1.0]) * self.mm_per_px
+
+
+# =======================================================================================================
+# Public API
+# =======================================================================================================
+def build_demo_head(out: Path, size: int = 512, grid: int = 9, progress: bool = True) -> Path:
+    """Build the demo head into ``out`` (replaced if it exists): texture ``size`` square, a ``grid`` x
+    ``grid`` virtual capture per region.  Returns ``out``."""
+    from tqdm import tqdm
+
+    from facerig_plugins.pca import PCARegionModel
+
+    if size < 64 or grid < 2:
+        raise ValueError("size must be at least 64 and grid at least 2")
+    out = Path(out)
+    face = detect_face()
+    uvs = uv_layout(face)
+    sample = image_sampler(face.photo)
+    texmap = TextureMap(face, uvs, size)
+    texture = texmap.unwrap(sample)
+    rois = region_rois(face, uvs, size)
+    capture = VirtualCapture(face, Rig(face), sample)
+
+    values = grid_values(grid)
+    jobs = [(name, a, b) for name in ("eyes", "mouth") for a in values for b in values]
+    frames: dict[str, list[tuple[float, float, np.ndarray, np.ndarray]]] = {"eyes": [], "mouth": []}
+    deformations = []
+    for name, a, b in tqdm(jobs, desc="virtual capture", disable=not progress, unit="frame"):
+        params = _params(name, a, b)
+        proxy = capture.proxy(name, params)
+        patch = texmap.extract(rois[name], proxy[:, :2], lambda q, n=name, p=params: capture.look(n, p, q))
+        deformations.append(face.delta_to_mesh(proxy - face.landmarks[:MESH_VERTICES]))
+        frames[name].append((a, b, patch, proxy))
+
+    vertices = face.to_mesh(face.landmarks[:MESH_VERTICES]).astype(np.float32)
+    regions = []
+    for name in ("eyes", "mouth"):
+        idx = vertices_in_roi(uvs, rois[name], size, size)
+        patches = np.stack([f[2] for f in frames[name]]).astype(np.float32)
+        region_verts = np.stack([face.to_mesh(f[3])[idx] for f in frames[name]]).astype(np.float32)
+        params = np.array([(f[0], f[1]) for f in frames[name]])
+        model = PCARegionModel.fit(patches, region_verts, latent_dim=2)
+        model = orient_latents(model, patches, region_verts, _axis_targets(name, params))
+        model.save(out / "regions" / name)
+        regions.append(RegionSpec(name=name, roi=rois[name], plugin="pca", path=f"regions/{name}"))
+
+    spec = HeadSpec(
+        name="astronaut",
+        texture=TextureSpec(file="texture.png", width=size, height=size),
+        mesh=MeshSpec(file="mesh.safetensors"),
+        metres_per_unit=0.001,
+        camera=demo_camera(vertices),
+        regions=tuple(regions),
+    )
+    basis = deformation_basis(np.stack(deformations), BASIS_MODES)
+    tex8 = np.clip(np.round(texture * 255.0), 0, 255).astype(np.uint8)
+    if out.exists():
+        shutil.rmtree(out / "regions", ignore_errors=True)
+    save_head(out, spec, tex8, vertices, face.triangles, uvs, basis)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m facerig.demo.build --out DIR [--size N] [--grid N]``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m facerig.demo.build",
+        description="Rebuild the built-in demo head from skimage's astronaut photo and MediaPipe FaceMesh.",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="head folder to write (replaced)")
+    parser.add_argument("--size", type=int, default=512, help="texture size in pixels (default 512)")
+    parser.add_argument("--grid", type=int, default=9, help="expression grid per region (default 9)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    start = time.perf_counter()
+    try:
+        build_demo_head(args.out, size=args.size, grid=args.grid, progress=not args.quiet)
+    except (ValueError, ImportError, RuntimeError) as exc:
+        print(f"facerig.demo.build: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+# =======================================================================================================
+# The face: landmarks, topology, scale
+# =======================================================================================================
+def detect_face() -> Face:
+    """FaceMesh on the astronaut photo -> landmarks, triangles and the pixel-to-millimetre scale."""
+    from skimage import data
+
+    rgb = data.astronaut()
+    landmarks = facemesh_landmarks(rgb)
+    photo = rgb.astype(np.float64) / 255.0
+    triangles = facemesh_triangles(landmarks[:MESH_VERTICES, :2])
+    ipd = np.linalg.norm(landmarks[IRIS[0][0], :2] - landmarks[IRIS[1][0], :2])
+    lo, hi = landmarks[:MESH_VERTICES].min(0), landmarks[:MESH_VERTICES].max(0)
+    return Face(photo, landmarks, triangles, INTER_PUPIL_MM / ipd, (lo + hi) / 2.0)
+
+
+def facemesh_landmarks(rgb: np.ndarray) -> np.ndarray:
+    """(478, 3) landmarks in pixels; FaceMesh's z is in units of the image width, so it is scaled alike."""
+    try:
+        import mediapipe as mp
+    except ImportError as exc:
+        raise ImportError(f"building the demo head needs mediapipe ({exc})") from None
+
+    h, w = rgb.shape[:2]
+    with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, refine_landmarks=True, max_num_faces=1) as fm:
+        result = fm.process(np.ascontiguousarray(rgb))
+    if not result.multi_face_landmarks:
+        raise RuntimeError("FaceMesh found no face in the demo photo")
+    lm = result.multi_face_landmarks[0].landmark
+    return np.array([[p.x * w, p.y * h, p.z * w] for p in lm], dtype=np.float64)
+
+
+def facemesh_triangles(xy: np.ndarray) -> np.ndarray:
+    """Triangles of FaceMesh's tessellation, plus fills for the eye and mouth openings, oriented.
+
+    FaceMesh ships its tessellation as an edge set.  A 3-clique is a face unless another vertex lies
+    inside it in 2D (such cliques wrap around a vertex); a few genuine faces fail that test where the
+    photo's projection folds, and are put back because they fill a hole of exactly their three edges.
+    The eye and mouth openings are holes in the tessellation; they get strips between the two lid /
+    lip contours, so the eyeballs and the mouth interior can be textured.
+    """
+    from mediapipe.python.solutions.face_mesh_connections import FACEMESH_TESSELATION
+
+    edges = {tuple(sorted(e)) for e in FACEMESH_TESSELATION}
+    neighbours: dict[int, set[int]] = {}
+    for a, b in edges:
+        neighbours.setdefault(a, set()).add(b)
+        neighbours.setdefault(b, set()).add(a)
+    cliques = sorted({tuple(sorted((a, b, c))) for a, b in edges for c in neighbours[a] & neighbours[b]})
+    faces, doubtful = [], []
+    for tri in cliques:
+        (faces if not _encloses_vertex(xy, tri) else doubtful).append(tri)
+    use = _edge_use(faces)
+    for tri in doubtful:
+        tri_edges = [tuple(sorted(e)) for e in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[0], tri[2]))]
+        if all(use.get(e, 0) == 1 for e in tri_edges):
+            faces.append(tri)
+            for e in tri_edges:
+                use[e] += 1
+    for upper, lower in (*EYE_CHAINS, (INNER_UPPER, INNER_LOWER)):
+        faces.extend(strip_triangles(upper, lower))
+    return orient_triangles(np.array(faces, dtype=np.int32), xy * np.array([1.0, -1.0]))
+
+
+def _encloses_vertex(xy: np.ndarray, tri: tuple[int, int, int]) -> bool:
+    a, b, c = xy[list(tri)]
+    m = np.array([b - a, c - a]).T
+    if abs(np.linalg.det(m)) < 1e-12:
+        return True
+    lam = np.linalg.solve(m, (xy - a).T).T
+    inside = (lam[:, 0] > 1e-9) & (lam[:, 1] > 1e-9) & (lam.sum(1) < 1 - 1e-9)
+    inside[list(tri)] = False
+    return bool(inside.any())
+
+
+def _edge_use(faces: list[tuple[int, int, int]]) -> dict[tuple[int, int], int]:
+    use: dict[tuple[int, int], int] = {}
+    for tri in faces:
+        for e in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[0], tri[2])):
+            key = tuple(sorted(e))
+            use[key] = use.get(key, 0) + 1
+    return use
+
+
+def strip_triangles(upper: Sequence[int], lower: Sequence[int]) -> list[tuple[int, int, int]]:
+    """Triangles between two contours that share their end points (lid margins, inner lips)."""
+    n = len(upper) - 1
+    tris = [(upper[0], lower[1], upper[1])]
+    for i in range(1, n - 1):
+        tris += [(upper[i], lower[i], lower[i + 1]), (upper[i], lower[i + 1], upper[i + 1])]
+    tris.append((upper[n - 1], lower[n - 1], upper[n]))
+    return tris
+
+
+def orient_triangles(triangles: np.ndarray, xy_up: np.ndarray) -> np.ndarray:
+    """Consistent winding by walking the mesh, then counter-clockwise (in x right, y up) overall."""
+    tris = triangles.copy()
+    by_edge: dict[tuple[int, int], list[int]] = {}
+    for t, tri in enumerate(tris):
+        for k in range(3):
+            by_edge.setdefault(tuple(sorted((tri[k], tri[(k + 1) % 3]))), []).append(t)
+    done = np.zeros(len(tris), bool)
+    for seed in range(len(tris)):
+        if done[seed]:
+            continue
+        done[seed] = True
+        stack = [seed]
+        while stack:
+            t = stack.pop()
+            tri = tris[t]
+            for k in range(3):
+                a, b = tri[k], tri[(k + 1) % 3]
+                for u in by_edge[tuple(sorted((a, b)))]:
+                    if done[u]:
+                        continue
+                    other = list(tris[u])
+                    # A consistent neighbour runs the shared edge the other way (b -> a).
+                    if any(other[j] == a and other[(j + 1) % 3] == b for j in range(3)):
+                        tris[u] = tris[u][::-1]
+                    done[u] = True
+                    stack.append(u)
+    if signed_areas(xy_up, tris).sum() < 0:
+        tris = tris[:, ::-1]
+    return np.ascontiguousarray(tris, dtype=np.int32)
+
+
+def signed_areas(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    a, b, c = points[triangles[:, 0]], points[triangles[:, 1]], points[triangles[:, 2]]
+    return 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+
+
+def vertex_adjacency(triangles: np.ndarray, n: int):
+    """Symmetric 0/1 sparse adjacency of the mesh graph."""
+    from scipy import sparse
+
+    i = np.concatenate([triangles[:, 0], triangles[:, 1], triangles[:, 2]])
+    j = np.concatenate([triangles[:, 1], triangles[:, 2], triangles[:, 0]])
+    adj = sparse.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
+    adj = ((adj + adj.T) > 0).astype(np.float64)
+    return adj.tocsr()
+
+
+# =======================================================================================================
+# UV layout and texture space
+# =======================================================================================================
+def uv_layout(face: Face) -> np.ndarray:
+    """Planar projection of the frontal face into [0.03, 0.97]^2, keeping the aspect ratio.
+
+    The inner lips are pushed apart first (harmonically, fading out towards the outer lip contour),
+    so the mouth opening keeps texture area for a mouth interior; then any triangle the projection
+    folds over (beside the nose, at the face outline) is relaxed until none is flipped.
+    """
+    adj = vertex_adjacency(face.triangles, MESH_VERTICES)
+    driven = {v: np.array([0.0, -1.2, 0.0]) for v in INNER_UPPER[1:-1]}
+    driven.update({v: np.array([0.0, 1.2, 0.0]) for v in INNER_LOWER[1:-1]})
+    outer = set(OUTER_UPPER) | set(OUTER_LOWER) | {INNER_UPPER[0], INNER_UPPER[-1]}
+    push = harmonic_field(adj, driven, outer | _far_from(adj, set(driven), 3))
+    up = unfold((face.xy + push[:, :2]) * np.array([1.0, -1.0]), face.triangles, adj)
+    lo, hi = up.min(0), up.max(0)
+    scale = (1.0 - 2.0 * UV_MARGIN) / (hi - lo).max()
+    uv = (up - (lo + hi) / 2.0) * scale + 0.5
+    return np.clip(uv, 0.0, 1.0).astype(np.float32)
+
+
+def unfold(points: np.ndarray, triangles: np.ndarray, adj, iterations: int = 200) -> np.ndarray:
+    """Move the vertices of flipped (clockwise) triangles towards their neighbours' mean until none is."""
+    pts = points.copy()
+    degree = np.asarray(adj.sum(1)).ravel()
+    for _ in range(iterations):
+        flipped = signed_areas(pts, triangles) <= 1e-9
+        if not flipped.any():
+            return pts
+        verts = np.unique(triangles[flipped])
+        ring = np.unique(np.concatenate([verts, adj[verts].indices]))
+        mean = (adj @ pts) / degree[:, None]
+        pts[ring] = 0.5 * pts[ring] + 0.5 * mean[ring]
+    raise RuntimeError("could not unfold the UV layout")
+
+
+def region_rois(face: Face, uvs: np.ndarray, size: int) -> dict[str, tuple[int, int, int, int]]:
+    """Texture rectangles for ``eyes`` (both eyes and lids) and ``mouth`` (lips, corners, some chin)."""
+    px = np.stack([uvs[:, 0] * size, (1.0 - uvs[:, 1]) * size], 1)
+    eye_ids = sorted({v for chains in EYE_CHAINS for chain in chains for v in chain})
+    lo, hi = px[eye_ids].min(0), px[eye_ids].max(0)
+    height = hi[1] - lo[1]
+    eyes = _rect(lo - [0.10 * (hi - lo)[0], 1.1 * height], hi + [0.10 * (hi - lo)[0], 0.9 * height], size)
+    lip_ids = sorted(set(OUTER_UPPER) | set(OUTER_LOWER))
+    lo, hi = px[lip_ids].min(0), px[lip_ids].max(0)
+    width, height = hi - lo
+    mouth = _rect(lo - [0.14 * width, 0.45 * height], hi + [0.14 * width, 0.80 * height], size)
+    if eyes[1] + eyes[3] > mouth[1]:
+        raise RuntimeError(f"eye and mouth regions overlap: {eyes} / {mouth}")
+    return {"eyes": eyes, "mouth": mouth}
+
+
+def _rect(lo: np.ndarray, hi: np.ndarray, size: int) -> tuple[int, int, int, int]:
+    x0, y0 = np.maximum(np.floor(lo), 0).astype(int)
+    x1, y1 = np.minimum(np.ceil(hi), size).astype(int)
+    return int(x0), int(y0), int(x1 - x0), int(y1 - y0)
+
+
+class TextureMap:
+    """Which triangle and barycentric weights each texel has, to fill texels from any image function."""
+
+    def __init__(self, face: Face, uvs: np.ndarray, size: int) -> None:
+        self.face = face
+        self.size = size
+        tex_px = np.stack([uvs[:, 0] * size, (1.0 - uvs[:, 1]) * size], 1).astype(np.float64)
+        self.tri_id, self.bary = rasterize(tex_px[face.triangles], size, size)
+        self.covered = self.tri_id >= 0
+        self.static: np.ndarray | None = None  # the neutral unwrap, once made
+
+    def image_points(self, mask: np.ndarray, vertex_xy: np.ndarray) -> np.ndarray:
+        """Image positions, through vertices at ``vertex_xy``, of the covered texels in ``mask``."""
+        tri = self.face.triangles[self.tri_id[mask]]
+        return np.einsum("nk,nkd->nd", self.bary[mask], vertex_xy[tri])
+
+    def unwrap(self, look: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        """The full texture through the neutral mesh; texels off the mesh get the nearest edge colour."""
+        tex = np.zeros((self.size, self.size, 3))
+        tex[self.covered] = look(self.image_points(self.covered, self.face.xy))
+        self.static = fill_outside(tex, self.covered)
+        return self.static
+
+    def extract(self, roi: tuple[int, int, int, int], vertex_xy: np.ndarray, look) -> np.ndarray:
+        """One ROI patch of a frame: every texel looks at the image through the given proxy vertices."""
+        if self.static is None:
+            raise RuntimeError("unwrap the static texture before extracting frames")
+        x, y, w, h = roi
+        region = np.zeros((self.size, self.size), bool)
+        region[y : y + h, x : x + w] = True
+        mask = region & self.covered
+        tex = self.static.copy()  # texels off the mesh keep the static texture's fill
+        tex[mask] = look(self.image_points(mask, vertex_xy))
+        return np.clip(tex[y : y + h, x : x + w], 0.0, 1.0)
+
+
+def fill_outside(texture: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """Texels off the mesh: the nearest covered texel's colour, blurred with distance, never black."""
+    from scipy import ndimage
+
+    if covered.all():
+        return texture
+    if not covered.any():
+        return np.broadcast_to(SKIN_FALLBACK, texture.shape).copy()
+    dist, (iy, ix) = ndimage.distance_transform_edt(~covered, return_indices=True)
+    nearest = texture[iy, ix]
+    blurred = np.stack([ndimage.gaussian_filter(nearest[..., c], 6.0) for c in range(3)], -1)
+    t = np.clip(dist / 12.0, 0.0, 1.0)[..., None]
+    out = np.where(covered[..., None], texture, (1 - t) * nearest + t * blurred)
+    return out
+
+
+# =======================================================================================================
+# Rasterising, locating and sampling (numpy, vectorised)
+# =======================================================================================================
+def rasterize(
+    tri_xy: np.ndarray, width: int, height: int, depth: np.ndarray | None = None, chunk: int = 4_000_000
+) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 3, 2) triangles in pixel units -> per pixel the covering triangle (-1: none) and weights.
+
+    Pixel (row i, column j) has its centre at (j + 0.5, i + 0.5).  Where triangles overlap, the one
+    with the largest interpolated ``depth`` wins (the most interior one when no depth is given).
+    """
+    tri_xy = np.asarray(tri_xy, dtype=np.float64)
+    a, b, c = tri_xy[:, 0], tri_xy[:, 1], tri_xy[:, 2]
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    lo, hi = tri_xy.min(1), tri_xy.max(1)
+    x0 = np.clip(np.ceil(lo[:, 0] - 0.5), 0, width).astype(np.int64)
+    x1 = np.clip(np.floor(hi[:, 0] - 0.5), -1, width - 1).astype(np.int64)
+    y0 = np.clip(np.ceil(lo[:, 1] - 0.5), 0, height).astype(np.int64)
+    y1 = np.clip(np.floor(hi[:, 1] - 0.5), -1, height - 1).astype(np.int64)
+    nx, ny = np.maximum(x1 - x0 + 1, 0), np.maximum(y1 - y0 + 1, 0)
+    counts = np.where(np.abs(det) > 1e-12, nx * ny, 0)
+
+    pix_all, tri_all, lam_all, key_all = [], [], [], []
+    order = np.flatnonzero(counts)
+    group = (np.cumsum(counts[order]) - 1) // chunk  # bounded memory: a few million candidates at a time
+    for g in np.unique(group):
+        ids = order[group == g]
+        t = np.repeat(ids, counts[ids])
+        first = np.repeat(np.cumsum(counts[ids]) - counts[ids], counts[ids])
+        local = np.arange(len(t)) - first
+        px = x0[t] + local % nx[t]
+        py = y0[t] + local // nx[t]
+        dx, dy = px + 0.5 - a[t, 0], py + 0.5 - a[t, 1]
+        l1 = (dx * (c[t, 1] - a[t, 1]) - dy * (c[t, 0] - a[t, 0])) / det[t]
+        l2 = ((b[t, 0] - a[t, 0]) * dy - (b[t, 1] - a[t, 1]) * dx) / det[t]
+        lam = np.stack([1.0 - l1 - l2, l1, l2], 1)
+        inside = lam.min(1) >= -1e-9
+        t, lam = t[inside], lam[inside]
+        pix_all.append(py[inside] * width + px[inside])
+        tri_all.append(t)
+        lam_all.append(lam)
+        key_all.append(np.einsum("nk,nk->n", lam, depth[t]) if depth is not None else lam.min(1))
+
+    tri_id = np.full(width * height, -1, np.int32)
+    bary = np.zeros((width * height, 3), np.float64)
+    if pix_all:
+        pix, tri, lam, key = (np.concatenate(v) for v in (pix_all, tri_all, lam_all, key_all))
+        best = np.lexsort((-key, pix))  # per pixel, the largest key first
+        first = best[np.r_[True, pix[best][1:] != pix[best][:-1]]]
+        tri_id[pix[first]] = tri[first]
+        bary[pix[first]] = lam[first]
+    return tri_id.reshape(height, width), bary.reshape(height, width, 3)
+
+
+def locate(points: np.ndarray, tri_xy: np.ndarray, depth: np.ndarray | None = None, cell: float = 0.25):
+    """For arbitrary 2D points: the covering triangle (-1: none) and exact barycentric weights.
+
+    The triangles are rasterised on a fine grid around the points to find candidates; the weights are
+    then computed exactly, so the map a triangle defines is affine down to the point.
+    """
+    lo = np.floor(points.min(0)) - 1.0
+    hi = np.ceil(points.max(0)) + 1.0
+    w, h = np.ceil((hi - lo) / cell).astype(int)
+    ids, _ = rasterize((tri_xy - lo) / cell, int(w), int(h), depth)
+    cells = np.floor((points - lo) / cell).astype(int)
+    t = ids[np.clip(cells[:, 1], 0, h - 1), np.clip(cells[:, 0], 0, w - 1)]
+    tri = tri_xy[np.maximum(t, 0)]
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    det = np.where(np.abs(det) > 1e-12, det, 1.0)
+    dx, dy = points[:, 0] - a[:, 0], points[:, 1] - a[:, 1]
+    l1 = (dx * (c[:, 1] - a[:, 1]) - dy * (c[:, 0] - a[:, 0])) / det
+    l2 = ((b[:, 0] - a[:, 0]) * dy - (b[:, 1] - a[:, 1]) * dx) / det
+    return t, np.stack([1.0 - l1 - l2, l1, l2], 1)
+
+
+def image_sampler(image: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """A cubic-spline sampler of ``image`` at continuous pixel positions (x, y): the photo is upsampled
+    about 4.5 times into the texture, and a cubic keeps that smoother than bilinear would."""
+    from scipy import ndimage
+
+    coeffs = [ndimage.spline_filter(image[..., c], order=3, mode="nearest") for c in range(3)]
+
+    def sample(xy: np.ndarray) -> np.ndarray:
+        coords = [xy[:, 1] - 0.5, xy[:, 0] - 0.5]
+        rgb = [ndimage.map_coordinates(k, coords, order=3, mode="nearest", prefilter=False) for k in coeffs]
+        return np.clip(np.stack(rgb, 1), 0.0, 1.0)
+
+    return sample
+
+
+def polygon_sdf(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Signed distance from points to a closed polygon: negative inside."""
+    a = polygon[None, :, :]
+    ab = np.roll(polygon, -1, axis=0)[None] - a
+    ap = points[:, None, :] - a
+    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    dist = np.linalg.norm(ap - t[..., None] * ab, axis=-1).min(1)
+    ay, by = a[..., 1], a[..., 1] + ab[..., 1]
+    py = points[:, None, 1]
+    crosses = (ay > py) != (by > py)
+    x_at = a[..., 0] + ab[..., 0] * (py - ay) / np.where(np.abs(ab[..., 1]) > 1e-12, ab[..., 1], 1e-12)
+    inside = (crosses & (points[:, None, 0] < x_at)).sum(1) % 2 == 1
+    return np.where(inside, -dist, dist)
+
+
+# =======================================================================================================
+# Expressions: displacement fields and the virtual capture
+# =======================================================================================================
+def harmonic_field(adj, driven: dict[int, np.ndarray], zero: set[int]) -> np.ndarray:
+    """(V, 3) field: given values at ``driven`` vertices, 0 at ``zero``, harmonic (smooth) elsewhere."""
+    from scipy.sparse.linalg import spsolve
+
+    n = adj.shape[0]
+    field = np.zeros((n, 3))
+    fixed = np.zeros(n, bool)
+    for v, value in driven.items():
+        field[v] = value
+        fixed[v] = True
+    fixed[list(zero - set(driven))] = True
+    free = np.flatnonzero(~fixed)
+    if len(free):
+        degree = np.asarray(adj.sum(1)).ravel()
+        lap = (-adj).tolil()
+        lap.setdiag(degree)
+        lap = lap.tocsr()
+        rhs = -(lap[free][:, np.flatnonzero(fixed)] @ field[fixed])
+        sol = spsolve(lap[free][:, free].tocsc(), rhs)
+        field[free] = np.asarray(sol).reshape(len(free), 3)
+    return field
+
+
+def _far_from(adj, sources: set[int], rings: int) -> set[int]:
+    """Vertices more than ``rings`` graph steps away from ``sources``."""
+    reach = np.zeros(adj.shape[0], bool)
+    reach[list(sources)] = True
+    for _ in range(rings):
+        reach = reach | (adj @ reach.astype(float) > 0)
+    return set(np.flatnonzero(~reach).tolist())
+
+
+def smooth_field(adj, field: np.ndarray, iterations: int = 2) -> np.ndarray:
+    """A few passes of neighbour averaging: the proxy geometry follows motion coarsely."""
+    degree = np.asarray(adj.sum(1)).ravel()[:, None]
+    for _ in range(iterations):
+        field = 0.5 * field + 0.5 * (adj @ field) / degree
+    return field
+
+
+class Rig:
+    """Unit displacement fields (pixel space, z as FaceMesh's) for the synthesised expressions."""
+
+    def __init__(self, face: Face) -> None:
+        self.face = face
+        self.adj = vertex_adjacency(face.triangles, MESH_VERTICES)
+        lm = face.landmarks
+        # Eyes: lids close onto a line a quarter up from the lower lid; corners stay.
+        driven: dict[int, np.ndarray] = {}
+        contour: set[int] = set()
+        for upper, lower in EYE_CHAINS:
+            contour |= set(upper) | set(lower)
+            for u, v in zip(upper[1:-1], lower[1:-1], strict=True):
+                meet = lm[v] + EYE_MEET * (lm[u] - lm[v])
+                driven[u] = _xy(meet - lm[u])
+                driven[v] = _xy(meet - lm[v])
+            driven[upper[0]] = driven[upper[-1]] = np.zeros(3)
+        self.eye_close = harmonic_field(self.adj, driven, _far_from(self.adj, contour, 3))
+
+        # Mouth: the jaw drops (lower lip and chin down, a little back), corners a third of it.
+        mouth_y = lm[list(INNER_UPPER + INNER_LOWER), 1].mean()
+        top_y = lm[list(OUTER_UPPER), 1].min()
+        oval = _face_oval()
+        chin_y = lm[oval, 1].max()
+        corners = (INNER_UPPER[0], INNER_UPPER[-1], OUTER_UPPER[0], OUTER_UPPER[-1])
+        drop = np.array([0.0, JAW_DROP_PX, 0.25 * JAW_DROP_PX])
+        driven = {v: drop for v in INNER_LOWER[1:-1] + OUTER_LOWER[1:-1]}
+        driven.update({v: np.zeros(3) for v in INNER_UPPER[1:-1] + OUTER_UPPER[1:-1]})
+        driven.update({v: 0.35 * drop for v in corners})
+        for v in oval:
+            driven[v] = drop * np.clip((lm[v, 1] - mouth_y) / (chin_y - mouth_y), 0.0, 1.0)
+        above = {v for v in range(MESH_VERTICES) if lm[v, 1] < top_y - 1.0}
+        self.jaw_open = harmonic_field(self.adj, driven, above)
+
+        # Closing: inner lips meet, the upper lip coming down further; the jaw rises with the lower lip.
+        gap = lm[list(INNER_LOWER)] - lm[list(INNER_UPPER)]
+        driven = {}
+        for k in range(1, len(INNER_UPPER) - 1):
+            driven[INNER_UPPER[k]] = _xy(LIPS_MEET * gap[k])
+            driven[INNER_LOWER[k]] = _xy((LIPS_MEET - 1.0) * gap[k])
+            driven[OUTER_UPPER[k]] = _xy(0.3 * LIPS_MEET * gap[k])
+            driven[OUTER_LOWER[k]] = _xy((LIPS_MEET - 1.0) * gap[k])
+        rise = _xy((LIPS_MEET - 1.0) * gap[len(gap) // 2])
+        driven.update({v: np.zeros(3) for v in corners})
+        for v in oval:
+            driven[v] = rise * np.clip((lm[v, 1] - mouth_y) / (chin_y - mouth_y), 0.0, 1.0)
+        self.lips_close = harmonic_field(self.adj, driven, above - set(driven))
+
+        # Smile / relax: the corners move outwards and up, or inwards and down.
+        lips = set(INNER_UPPER + INNER_LOWER + OUTER_UPPER + OUTER_LOWER)
+        far = _far_from(self.adj, lips, 3)
+        self.smile = self._corners(corners, SMILE_PX, far)
+        self.relax = self._corners(corners, RELAX_PX, far)
+
+    def _corners(self, corners: Sequence[int], move: tuple[float, float], far: set[int]) -> np.ndarray:
+        cx = self.face.landmarks[list(corners), 0].mean()
+        driven = {}
+        for v in corners:
+            side = np.sign(self.face.landmarks[v, 0] - cx)
+            driven[v] = np.array([side * move[0], move[1], 0.0])
+        return harmonic_field(self.adj, driven, far)
+
+    def displacement(self, region: str, params: dict[str, float]) -> np.ndarray:
+        """(V, 3) pixel-space displacement of the expression ``params`` of ``region``."""
+        if region == "eyes":
+            c = params["closure"]
+            return (c if c >= 0 else EYE_WIDEN * c) * self.eye_close
+        o, s = params["open"], params["smile"]
+        field = max(o, 0.0) * self.jaw_open + max(-o, 0.0) * self.lips_close
+        return field + max(s, 0.0) * self.smile + max(-s, 0.0) * self.relax
+
+
+def _xy(v: np.ndarray) -> np.ndarray:
+    return np.array([v[0], v[1], 0.0])
+
+
+def _face_oval() -> list[int]:
+    from mediapipe.python.solutions.face_mesh_connections import FACEMESH_FACE_OVAL
+
+    return sorted({v for e in FACEMESH_FACE_OVAL for v in e})
+
+
+class VirtualCapture:
+    """The photo as a face in a given expression: warped skin plus painted eyeballs and mouth cavity."""
+
+    def __init__(self, face: Face, rig: Rig, sample: Callable[[np.ndarray], np.ndarray]) -> None:
+        self.face = face
+        self.rig = rig
+        self.sample = sample
+        lm = face.landmarks
+        self.eyes = [self._eye(upper, lower, iris) for (upper, lower), iris in zip(EYE_CHAINS, IRIS, strict=True)]
+        self.inner_neutral = lm[list(INNER_UPPER + INNER_LOWER[-2:0:-1]), :2]
+
+    def _eye(self, upper, lower, iris) -> dict:
+        lm = self.face.landmarks
+        centre = lm[iris[0], :2]
+        radius = float(np.mean([np.linalg.norm(lm[i, :2] - centre) for i in iris[1]]))
+        opening = lm[list(upper) + list(lower[-2:0:-1]), :2]
+        # Sclera and iris colours from the photo's own pixels inside the opening.
+        lo, hi = np.floor(opening.min(0)).astype(int), np.ceil(opening.max(0)).astype(int)
+        rows, cols = np.mgrid[lo[1] : hi[1], lo[0] : hi[0]]
+        pix = np.stack([cols.ravel(), rows.ravel()], 1) + 0.5
+        colours = self.face.photo[rows.ravel(), cols.ravel()]
+        inside = polygon_sdf(pix, opening) < -0.5
+        r = np.linalg.norm(pix - centre, axis=1)
+        white = colours[inside & (r > radius + 0.8)]
+        if len(white) < 3:
+            sclera = np.array([0.85, 0.80, 0.78])
+        else:
+            bright = white[white.sum(1) >= np.median(white.sum(1))]
+            sclera = bright.mean(0)
+        iris_px = colours[inside & (r < radius * 0.8)]
+        iris_colour = iris_px.mean(0) if len(iris_px) else np.array([0.3, 0.2, 0.15])
+        half_width = 0.5 * np.linalg.norm(lm[upper[0], :2] - lm[upper[-1], :2])
+        return {
+            "upper": upper, "lower": lower, "centre": centre, "radius": radius, "opening": opening,
+            "sclera": sclera, "iris": iris_colour, "play": max(half_width - radius, 0.0),
+        }
+
+    def proxy(self, region: str, params: dict[str, float]) -> np.ndarray:
+        """(V, 3) pixel-space proxy vertices: neutral plus a damped, smoothed share of the motion."""
+        motion = self.rig.displacement(region, params)
+        return self.face.landmarks[:MESH_VERTICES] + PROXY_SHARE[region] * smooth_field(self.rig.adj, motion)
+
+    def look(self, region: str, params: dict[str, float], q: np.ndarray) -> np.ndarray:
+        """Colours of the expression's image at pixel positions ``q`` (N, 2)."""
+        lm = self.face.landmarks[:MESH_VERTICES]
+        moved = lm + self.rig.displacement(region, params)
+        tri = self.face.triangles
+        t, lam = locate(q, moved[tri, :2], depth=-moved[tri, 2])
+        src = np.einsum("nk,nkd->nd", lam, lm[tri[np.maximum(t, 0)], :2])
+        src = np.where((t >= 0)[:, None], src, q)
+        colour = self.sample(src)
+        if region == "eyes":
+            for eye in self.eyes:
+                opening = moved[list(eye["upper"]) + list(eye["lower"][-2:0:-1]), :2]
+                alpha = np.clip(-polygon_sdf(q, opening) / 0.6, 0.0, 1.0)[:, None]
+                if alpha.any():
+                    colour = (1 - alpha) * colour + alpha * self._eyeball(eye, q, params["gaze"])
+        else:
+            inner = moved[list(INNER_UPPER + INNER_LOWER[-2:0:-1]), :2]
+            alpha = np.clip(-polygon_sdf(q, inner) / 0.6, 0.0, 1.0)[:, None]
+            if alpha.any():
+                colour = (1 - alpha) * colour + alpha * self._mouth_interior(q, moved, inner)
+        return colour
+
+    def _eyeball(self, eye: dict, q: np.ndarray, gaze: float) -> np.ndarray:
+        """The eyeball, fixed in the image: the photo's inside the neutral opening, sclera beyond, and
+        the iris moved by ``gaze`` (its old place painted over with sclera)."""
+        shift = np.array([gaze * GAZE_SHARE * eye["play"], 0.0])
+        r = eye["radius"]
+        inside = np.clip(1.0 - polygon_sdf(q, eye["opening"]) / 0.5, 0.0, 1.0)[:, None]
+        base = inside * self.sample(q) + (1 - inside) * eye["sclera"]
+        cover = np.clip((r + 0.7 - np.linalg.norm(q - eye["centre"], axis=1)) / 1.0, 0.0, 1.0)
+        cover = (cover * min(1.0, abs(shift[0]) / 0.75))[:, None]
+        base = (1 - cover) * base + cover * eye["sclera"]
+        src = q - shift
+        seen = np.clip(1.0 - polygon_sdf(src, eye["opening"]) / 0.5, 0.0, 1.0)[:, None]
+        iris = seen * self.sample(src) + (1 - seen) * eye["iris"]
+        disc = np.clip((r + 0.5 - np.linalg.norm(src - eye["centre"], axis=1)) / 1.0, 0.0, 1.0)[:, None]
+        return (1 - disc) * base + disc * iris
+
+    def _mouth_interior(self, q: np.ndarray, moved: np.ndarray, inner: np.ndarray) -> np.ndarray:
+        """Upper teeth stay with the skull (the photo's, inside the neutral opening); below them a dark
+        cavity, darker inside, and a hint of the lower teeth riding on the lower lip."""
+        depth = np.clip(-polygon_sdf(q, inner) / 2.5, 0.0, 1.0)[:, None]
+        cavity = (1 - depth) * np.array([0.36, 0.14, 0.13]) + depth * np.array([0.09, 0.03, 0.03])
+        lower = moved[list(INNER_LOWER), :2]
+        lower0 = self.face.landmarks[list(INNER_LOWER), :2]
+        y_low = np.interp(q[:, 0], lower[:, 0], lower[:, 1])
+        y_low0 = np.interp(q[:, 0], lower0[:, 0], lower0[:, 1])
+        band = np.clip(0.3 * (y_low - y_low0), 0.0, 1.6)
+        above = y_low - q[:, 1]
+        teeth_low = np.clip(np.minimum(above / 0.4, (band - above) / 0.6), 0.0, 1.0)[:, None]
+        cavity = (1 - teeth_low) * cavity + teeth_low * np.array([0.66, 0.62, 0.56])
+        keep = np.clip(1.0 - polygon_sdf(q, self.inner_neutral) / 0.5, 0.0, 1.0)[:, None]
+        return keep * self.sample(q) + (1 - keep) * cavity
+
+
+# =======================================================================================================
+# Sampling the expressions, orienting the latents, the basis and the camera
+# =======================================================================================================
+def grid_values(grid: int) -> np.ndarray:
+    """``grid`` values in [-1, 1], denser near 0 (most frames of real footage are near neutral)."""
+    u = np.linspace(-1.0, 1.0, grid)
+    return np.sign(u) * np.abs(u) ** SAMPLE_POWER
+
+
+def _params(region: str, a: float, b: float) -> dict[str, float]:
+    """Grid values -> expression parameters.  eyes: a closure (+ shut, - wide), b gaze; mouth: a
+    opening (+ jaw open, - lips closed), b smile."""
+    if region == "eyes":
+        return {"closure": float(a), "gaze": float(b)}
+    return {"open": float(a), "smile": float(b)}
+
+
+def _axis_targets(region: str, params: np.ndarray) -> np.ndarray:
+    """What latent x and y should follow: eyes (gaze, openness = -closure); mouth (smile, opening)."""
+    a, b = params[:, 0], params[:, 1]
+    return np.stack([b, -a], 1) if region == "eyes" else np.stack([b, a], 1)
+
+
+def orient_latents(model, patches: np.ndarray, vertices: np.ndarray, targets: np.ndarray):
+    """Rotate (orthogonally, so latents stay whitened) so latent axis k follows ``targets[:, k]``."""
+    z = model.encode_batch(patches, vertices).astype(np.float64)
+    t = targets - targets.mean(0)
+    t = t / np.maximum(t.std(0), 1e-12)
+    u, _, vt = np.linalg.svd(t.T @ z)  # orthogonal Procrustes: rotation @ z ~ targets
+    return model.rotated(u @ vt)
+
+
+def deformation_basis(deformations: np.ndarray, modes: int) -> np.ndarray:
+    """(K, V, 3) leading modes of the whole-mesh deformations from neutral, each one std in size."""
+    n = len(deformations)
+    flat = deformations.reshape(n, -1)
+    _, s, vt = np.linalg.svd(flat, full_matrices=False)
+    keep = int(min(modes, np.sum(s > 1e-6 * max(s[0], 1e-12))))
+    basis = vt[:keep] * (s[:keep] / np.sqrt(n))[:, None]
+    return basis.reshape(keep, *deformations.shape[1:]).astype(np.float32)
+
+
+def demo_camera(vertices: np.ndarray, fov_y_deg: float = 25.0, fill: float = 0.85) -> CameraSpec:
+    """A perspective camera in front of the face (+z), far enough that the face fills ``fill`` of it."""
+    lo, hi = vertices.min(0), vertices.max(0)
+    centre = (lo + hi) / 2.0
+    extent = float(max(hi[0] - lo[0], hi[1] - lo[1]))
+    distance = extent / fill / (2.0 * np.tan(np.radians(fov_y_deg) / 2.0)) + float(hi[2] - centre[2])
+    target = (float(centre[0]), float(centre[1]), float(centre[2]))
+    position = (target[0], target[1], target[2] + round(distance, 1))
+    return CameraSpec(fov_y_deg=fov_y_deg, position=position, target=target, up=(0.0, 1.0, 0.0),
+                      near=round(distance / 10.0, 1), far=round(distance * 4.0, 1))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

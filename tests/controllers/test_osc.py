@@ -1,0 +1,415 @@
+"""The OSC controller: routing and counting from bytes, then real UDP and TCP sockets on 127.0.0.1."""
+
+import json
+import logging
+import math
+import random
+import socket
+import struct
+import time
+
+import pytest
+from facerig_controllers.osc import OSCController
+
+from facerig.control import ControlState, SmoothingConfig
+from facerig.controller import ControllerContext
+from facerig.errors import FacerigError
+from facerig.wire import osc
+
+BOUNDS = {"eyes": [[-4, 4], [-4, 4]], "mouth": [[-4, 4], [-4, 4]]}
+
+
+def make_state(clock=time.time):
+    return ControlState(BOUNDS, SmoothingConfig(time_constant=0), clock=clock)
+
+
+def make(state=None, status=lambda: {"fps": 30.0, "frames": 7}, **options):
+    state = state or make_state()
+    return OSCController("127.0.0.1:0", ControllerContext(state, status), options), state
+
+
+def msg(address, *args):
+    return osc.encode_message(address, list(args))
+
+
+def feed(ctrl, data, now=None):
+    replies = []
+    ctrl.handle_packet(data, replies.append, now=now)
+    return [osc.decode_packet(r)[0] for r in replies]
+
+
+def wait_for(pred, timeout=2.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.005)
+    return pred()
+
+
+# -- routing from bytes (no sockets) ------------------------------------------------------------------
+def test_latent_addresses_set_axes():
+    ctrl, state = make()
+    feed(ctrl, msg("/facerig/eyes/xy", 1.0, -2))  # an int where a float is expected
+    feed(ctrl, msg("/facerig/mouth/x", 0.5))
+    feed(ctrl, msg("/facerig/mouth/y", -0.25))
+    assert state.snapshot().targets == {"eyes": (1.0, -2.0), "mouth": (0.5, -0.25)}
+    feed(ctrl, msg("/facerig/eyes/z", 3.0))  # fewer values set the first axes
+    assert state.snapshot().targets["eyes"] == (3.0, -2.0)
+    feed(ctrl, msg("/facerig/eyes/z", 9.0, -9.0))  # clamped by the state
+    snap = state.snapshot()
+    assert snap.targets["eyes"] == (4.0, -4.0) and snap.applied == 5
+    s = ctrl.stats()
+    assert s["received"] == 5 and s["messages"] == 5 and s["applied"] == 5 and s["bad"] == 0
+
+
+BAD_MESSAGES = [
+    (msg("/facerig/eyes/xy", 1.0), "wrong_arg_count"),
+    (msg("/facerig/eyes/xy", 1.0, 2.0, 3.0), "wrong_arg_count"),
+    (msg("/facerig/eyes/x"), "wrong_arg_count"),
+    (msg("/facerig/eyes/z"), "wrong_arg_count"),
+    (msg("/facerig/eyes/z", 1.0, 2.0, 3.0), "too_many_axes"),
+    (msg("/facerig/eyes/xy", "a", 1.0), "wrong_type"),
+    (msg("/facerig/eyes/x", "0.5"), "wrong_type"),
+    (b"/facerig/eyes/x\x00,T\x00\x00", "wrong_type"),  # a bool is not a number
+    (msg("/facerig/eyes/xy", math.nan, 0.0), "not_finite"),
+    (msg("/facerig/mouth/y", math.inf), "not_finite"),
+    (msg("/facerig/mouth/x", -math.inf), "not_finite"),
+    (msg("/facerig/nose/xy", 1.0, 2.0), "unknown_region"),
+    (msg("/facerig/eyes/w", 1.0), "unknown_address"),
+    (msg("/facerig/eyes", 1.0), "unknown_address"),
+    (msg("/other/eyes/x", 1.0), "unknown_address"),
+    (msg("/facerig"), "unknown_address"),
+    (msg("/facerig/preset/smile"), "unknown_address"),
+    (msg("/facerig/clip/play", "walk"), "unknown_address"),
+    (msg("/facerig/record/start"), "unknown_address"),
+    (msg("/facerig/source", "osc"), "unknown_address"),
+    (msg("/facerig/smoothing", -0.5), "bad_smoothing"),
+    (msg("/facerig/smoothing", "x"), "wrong_type"),
+    (msg("/facerig/smoothing"), "wrong_arg_count"),
+    (b"", "malformed"),
+    (b"garbage!", "malformed"),
+    (b"/facerig/eyes/xy\x00\x00\x00\x00,ff\x00\x00\x00\x00\x00", "malformed"),  # truncated
+    (b"/facerig/eyes/x\x00,q\x00\x00\x00\x00\x00\x00", "malformed"),  # unknown type tag
+]
+
+
+@pytest.mark.parametrize("data,reason", BAD_MESSAGES, ids=[f"{i}-{r}" for i, (_, r) in enumerate(BAD_MESSAGES)])
+def test_bad_input_is_dropped_and_counted(data, reason):
+    ctrl, state = make()
+    assert feed(ctrl, data) == []
+    s = ctrl.stats()
+    assert s["bad_by_reason"] == {reason: 1} and s["bad"] == 1 and s["received"] == 1
+    assert "applied" not in s
+    assert state.snapshot().applied == 0
+
+
+def test_not_built_yet_addresses_are_logged_once(caplog):
+    ctrl, _ = make()
+    with caplog.at_level(logging.INFO, logger="facerig_controllers.osc"):
+        for _ in range(3):
+            feed(ctrl, msg("/facerig/preset/save", "a"))
+    lines = [r for r in caplog.records if r.name == "facerig_controllers.osc" and "not supported yet" in r.getMessage()]
+    assert len(lines) == 1 and "preset" in lines[0].getMessage()
+    assert ctrl.stats()["bad_by_reason"] == {"unknown_address": 3}
+
+
+def test_smoothing_sets_the_time_constant():
+    ctrl, state = make()
+    feed(ctrl, msg("/facerig/smoothing", 0.05))
+    assert state.time_constant == pytest.approx(0.05)  # OSC floats are 32-bit
+    feed(ctrl, msg("/facerig/smoothing", 0))
+    assert state.time_constant == 0.0
+
+
+def test_ping_and_status_reply():
+    ctrl, _ = make()
+    assert feed(ctrl, msg("/facerig/ping")) == [osc.Message("/facerig/pong", (), None)]
+    (reply,) = feed(ctrl, msg("/facerig/status"))
+    assert reply.address == "/facerig/status"
+    assert json.loads(reply.args[0]) == {"fps": 30.0, "frames": 7}
+    assert ctrl.stats()["replies"] == 2
+
+
+def test_status_with_numpy_values_is_plain_json():
+    import numpy as np
+
+    ctrl, _ = make(status=lambda: {"latents": {"eyes": (np.float32(0.5), np.float64(1.0))}, "a": np.arange(2)})
+    (reply,) = feed(ctrl, msg("/facerig/status"))
+    assert json.loads(reply.args[0]) == {"latents": {"eyes": [0.5, 1.0]}, "a": [0, 1]}
+
+
+def test_status_that_raises_still_answers():
+    def broken():
+        raise RuntimeError("boom")
+
+    ctrl, _ = make(status=broken)
+    (reply,) = feed(ctrl, msg("/facerig/status"))
+    assert "boom" in json.loads(reply.args[0])["error"]
+
+
+def test_failing_reply_is_counted_not_raised():
+    ctrl, _ = make()
+
+    def reply(_):
+        raise OSError("gone")
+
+    ctrl.handle_packet(msg("/facerig/ping"), reply)
+    assert ctrl.stats()["reply_failed"] == 1
+
+
+def test_bundle_is_one_atomic_event():
+    ctrl, state = make()
+    bundle = osc.encode_bundle([
+        msg("/facerig/eyes/xy", 1.0, 2.0),
+        osc.encode_bundle([msg("/facerig/mouth/x", -1.0)]),
+        msg("/facerig/mouth/y", 3),
+    ])
+    feed(ctrl, bundle)
+    snap = state.snapshot()
+    assert snap.applied == 1
+    assert snap.targets == {"eyes": (1.0, 2.0), "mouth": (-1.0, 3.0)}
+    assert ctrl.stats()["messages"] == 3 and ctrl.stats()["applied"] == 1
+
+
+def test_bad_message_inside_a_bundle_is_counted_and_the_rest_applies():
+    ctrl, state = make()
+    bundle = osc.encode_bundle([
+        msg("/facerig/eyes/x", 1.5),
+        msg("/facerig/eyes/y", math.nan),
+        msg("/facerig/nose/x", 1.0),
+        msg("/facerig/mouth/xy", 0.5, 0.5),
+        msg("/facerig/ping"),
+    ])
+    replies = feed(ctrl, bundle)
+    snap = state.snapshot()
+    assert snap.applied == 1 and snap.targets == {"eyes": (1.5, 0.0), "mouth": (0.5, 0.5)}
+    assert ctrl.stats()["bad_by_reason"] == {"not_finite": 1, "unknown_region": 1}
+    assert [r.address for r in replies] == ["/facerig/pong"]
+
+
+def test_bundle_time_tags_are_ignored_by_default():
+    ctrl, state = make()
+    feed(ctrl, osc.encode_bundle([msg("/facerig/eyes/x", 2.0)], at=time.time() + 30))
+    assert state.snapshot().targets["eyes"] == (2.0, 0.0)
+
+
+def test_bundle_time_tags_schedule_without_blocking():
+    now = [1_000_000.0]
+    state = make_state(clock=lambda: now[0])
+    ctrl, _ = make(state, bundle_timetags=True)
+    t0 = time.monotonic()
+    feed(ctrl, osc.encode_bundle([msg("/facerig/eyes/xy", 1.0, 1.0)], at=now[0] + 5.0), now=now[0])
+    feed(ctrl, osc.encode_bundle([msg("/facerig/mouth/x", 2.0)]), now=now[0])  # immediate
+    assert time.monotonic() - t0 < 0.5
+    assert state.snapshot().targets == {"eyes": (0.0, 0.0), "mouth": (2.0, 0.0)}
+    now[0] += 5.0
+    assert state.snapshot().targets == {"eyes": (1.0, 1.0), "mouth": (2.0, 0.0)}
+
+
+def test_nested_bundles_with_different_time_tags_become_one_event_each():
+    now = [1_000_000.0]
+    state = make_state(clock=lambda: now[0])
+    ctrl, _ = make(state, bundle_timetags=True)
+    bundle = osc.encode_bundle([
+        msg("/facerig/eyes/x", 1.0),
+        osc.encode_bundle([msg("/facerig/eyes/y", 2.0), msg("/facerig/mouth/x", 3.0)], at=now[0] + 1),
+    ], at=now[0] - 1)
+    feed(ctrl, bundle, now=now[0])
+    assert state.snapshot().targets == {"eyes": (1.0, 0.0), "mouth": (0.0, 0.0)}
+    now[0] += 1
+    snap = state.snapshot()
+    assert snap.targets == {"eyes": (1.0, 2.0), "mouth": (3.0, 0.0)} and snap.applied == 2
+
+
+def test_time_tags_far_ahead_are_dropped():
+    ctrl, state = make(bundle_timetags=True, bundle_max_ahead_s=10)
+    feed(ctrl, osc.encode_bundle([msg("/facerig/eyes/x", 1.0)], at=time.time() + 3600))
+    assert ctrl.stats()["bad_by_reason"] == {"timetag_too_far": 1}
+    assert state.snapshot().applied == 0
+
+
+def test_fuzzed_packets_never_raise_and_counters_add_up():
+    ctrl, state = make()
+    rng = random.Random(2024)
+    seeds = [
+        msg("/facerig/eyes/xy", 0.5, -1.0),
+        msg("/facerig/mouth/z", 1, 2.5),
+        msg("/facerig/smoothing", 0.01),
+        msg("/facerig/ping"),
+        osc.encode_bundle([msg("/facerig/eyes/x", 1.0), osc.encode_bundle([msg("/facerig/mouth/y", 2.0)])]),
+    ]
+    n = 3000
+    decoded_packets = decoded_messages = 0
+    for _ in range(n):
+        data = bytearray(rng.choice(seeds))
+        for _ in range(rng.randint(0, 3)):
+            pos = rng.randrange(len(data))
+            data[pos] = rng.randrange(256) if rng.random() < 0.7 else 0
+        if rng.random() < 0.2:
+            del data[rng.randrange(len(data)):]
+        data = bytes(data)
+        try:
+            decoded_messages += len(osc.decode_packet(data))
+            decoded_packets += 1
+        except osc.OSCDecodeError:
+            pass
+        ctrl.handle_packet(data, lambda _: None)
+    s = ctrl.stats()
+    assert s["received"] == n
+    assert s["bad_by_reason"].get("malformed", 0) == n - decoded_packets
+    assert s["messages"] == decoded_messages
+    assert s["bad"] - s["bad_by_reason"].get("malformed", 0) <= decoded_messages
+    for values in state.snapshot().targets.values():
+        assert all(math.isfinite(v) and -4 <= v <= 4 for v in values)
+
+
+# -- real sockets ---------------------------------------------------------------------------------------
+@pytest.fixture
+def server():
+    ctrl, state = make()
+    ctrl.start()
+    yield ctrl, state
+    ctrl.stop()
+
+
+def udp_send(addr, data, want_reply=False, timeout=2.0):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(timeout)
+        s.sendto(data, addr)
+        if want_reply:
+            return osc.decode_packet(s.recvfrom(65536)[0])[0]
+    return None
+
+
+def tcp_read_packet(sock, decoder, timeout=2.0):
+    sock.settimeout(timeout)
+    while True:
+        packets = decoder.feed(sock.recv(65536))
+        if packets:
+            return osc.decode_packet(packets[0])[0]
+
+
+def test_udp_sets_state_and_clamps(server):
+    ctrl, state = server
+    udp_send(ctrl.address, msg("/facerig/eyes/xy", 1.0, 12.0))
+    assert wait_for(lambda: state.snapshot().targets["eyes"] == (1.0, 4.0))
+    assert ctrl.stats()["received"] == 1
+
+
+def test_udp_bundle_applies_atomically(server):
+    ctrl, state = server
+    udp_send(ctrl.address, osc.encode_bundle([msg("/facerig/eyes/xy", 1.0, 2.0), msg("/facerig/mouth/xy", 3.0, -1.0)]))
+    assert wait_for(lambda: state.snapshot().applied == 1)
+    assert state.snapshot().targets == {"eyes": (1.0, 2.0), "mouth": (3.0, -1.0)}
+
+
+def test_udp_ping_and_status_reply_to_the_sender(server):
+    ctrl, _ = server
+    assert udp_send(ctrl.address, msg("/facerig/ping"), want_reply=True).address == "/facerig/pong"
+    reply = udp_send(ctrl.address, msg("/facerig/status"), want_reply=True)
+    assert reply.address == "/facerig/status" and json.loads(reply.args[0])["frames"] == 7
+
+
+def test_udp_garbage_is_counted_and_the_server_keeps_going(server):
+    ctrl, state = server
+    for data in (b"", b"\x00" * 7, b"#bundle\x00" + b"\xff" * 40, b"/facerig/eyes/x\x00,f\x00\x00"):
+        udp_send(ctrl.address, data)
+    udp_send(ctrl.address, msg("/facerig/eyes/x", -1.0))
+    assert wait_for(lambda: state.snapshot().targets["eyes"] == (-1.0, 0.0))
+    assert wait_for(lambda: ctrl.stats()["received"] == 5)
+    assert ctrl.stats()["bad"] == 4
+
+
+@pytest.mark.parametrize("framing", [osc.SLIP, osc.LENGTH])
+def test_tcp_both_framings(server, framing):
+    ctrl, state = server
+    with socket.create_connection(ctrl.address, timeout=2) as s:
+        stream = osc.frame(msg("/facerig/eyes/x", 2.0), framing) + osc.frame(
+            osc.encode_bundle([msg("/facerig/mouth/xy", 1.0, 1.0), msg("/facerig/eyes/y", -3.0)]), framing)
+        for i in range(0, len(stream), 5):  # arbitrary segmenting must not matter
+            s.sendall(stream[i:i + 5])
+        s.sendall(osc.frame(msg("/facerig/ping"), framing))
+        decoder = osc.StreamDecoder(framing)
+        assert tcp_read_packet(s, decoder).address == "/facerig/pong"  # replied in the client's framing
+        s.sendall(osc.frame(msg("/facerig/status"), framing))
+        reply = tcp_read_packet(s, decoder)
+        assert json.loads(reply.args[0]) == {"fps": 30.0, "frames": 7}
+    snap = state.snapshot()
+    assert snap.targets == {"eyes": (2.0, -3.0), "mouth": (1.0, 1.0)} and snap.applied == 2
+
+
+def test_tcp_oversize_length_closes_that_connection_only(server):
+    ctrl, state = server
+    with socket.create_connection(ctrl.address, timeout=2) as s:
+        s.sendall(struct.pack(">I", 10_000_000) + b"x" * 100)
+        s.settimeout(2)
+        assert s.recv(10) == b""  # closed by the server
+    assert ctrl.stats()["bad_by_reason"] == {"oversize": 1}
+    with socket.create_connection(ctrl.address, timeout=2) as s:
+        s.sendall(osc.frame_slip(msg("/facerig/eyes/x", 1.0)))
+        assert wait_for(lambda: state.snapshot().targets["eyes"] == (1.0, 0.0))
+
+
+def test_tcp_connections_are_bounded():
+    ctrl, state = make(max_connections=2)
+    ctrl.start()
+    try:
+        a = socket.create_connection(ctrl.address, timeout=2)
+        b = socket.create_connection(ctrl.address, timeout=2)
+        assert wait_for(lambda: ctrl.stats().get("tcp_connections") == 2)
+        c = socket.create_connection(ctrl.address, timeout=2)
+        c.settimeout(2)
+        try:
+            assert c.recv(10) == b""
+        except ConnectionResetError:
+            pass
+        assert wait_for(lambda: ctrl.stats().get("tcp_refused") == 1)
+        a.close()
+        c.close()
+        b.sendall(osc.frame_length_prefixed(msg("/facerig/mouth/x", 1.0)))
+        assert wait_for(lambda: state.snapshot().targets["mouth"] == (1.0, 0.0))
+        b.close()
+    finally:
+        ctrl.stop()
+
+
+def test_stop_is_prompt_even_with_a_client_connected():
+    ctrl, _ = make()
+    ctrl.start()
+    s = socket.create_connection(ctrl.address, timeout=2)
+    assert wait_for(lambda: ctrl.stats().get("tcp_connections") == 1)
+    t0 = time.monotonic()
+    ctrl.stop()
+    assert time.monotonic() - t0 < 1.0
+    assert not any(t.is_alive() for t in ctrl._threads)
+    s.close()
+
+
+def test_udp_only_option():
+    ctrl, state = make(tcp=False)
+    ctrl.start()
+    try:
+        udp_send(ctrl.address, msg("/facerig/eyes/x", 1.0))
+        assert wait_for(lambda: state.snapshot().applied == 1)
+        assert len(ctrl._threads) == 1
+    finally:
+        ctrl.stop()
+
+
+def test_bind_failure_names_the_address_and_flag():
+    ctrl, _ = make()
+    ctrl.start()
+    try:
+        host, port = ctrl.address
+        other = OSCController(f"{host}:{port}", ControllerContext(make_state()))
+        with pytest.raises(FacerigError, match=rf"127\.0\.0\.1:{port}.*--osc"):
+            other.start()
+    finally:
+        ctrl.stop()
+
+
+@pytest.mark.parametrize("endpoint", ["nonsense", "127.0.0.1:99999", "no.such.host.invalid:9000"])
+def test_bad_endpoint_is_one_clear_error(endpoint):
+    with pytest.raises(FacerigError, match="--osc"):
+        OSCController(endpoint, ControllerContext(make_state())).start()

@@ -1,0 +1,88 @@
+"""``facerig send``: argument typing, errors, and round trips against a real OSC controller."""
+
+import socket
+import time
+
+import pytest
+from facerig_controllers.osc import OSCController
+
+from facerig.control import ControlState, SmoothingConfig
+from facerig.controller import ControllerContext
+from facerig.errors import FacerigError
+from facerig.tools.send import parse_arg, send
+
+
+@pytest.mark.parametrize("text,value", [
+    ("-3", -3), ("+7", 7), ("0", 0), ("12345678901", 12345678901),
+    ("0.5", 0.5), ("-.25", -0.25), ("1e3", 1000.0), ("2.", 2.0), ("-1.5E-2", -0.015),
+    ("abc", "abc"), ("nan", "nan"), ("inf", "inf"), ("1_000", "1_000"), (" 3", " 3"), ("", ""), ("0x10", "0x10"),
+])
+def test_arguments_are_typed_by_their_form(text, value):
+    out = parse_arg(text)
+    assert out == value and type(out) is type(value)
+
+
+def test_integers_past_64_bits_are_refused():
+    with pytest.raises(ValueError, match="64 bits"):
+        parse_arg("9" * 30)
+
+
+@pytest.mark.parametrize("to", ["localhost", "127.0.0.1:", "127.0.0.1:x", "127.0.0.1:70000", "127.0.0.1:0",
+                                "no.such.host.invalid:9000"])
+def test_bad_destination_is_a_value_error(to):
+    with pytest.raises(ValueError, match="--to"):
+        send("/facerig/ping", [], to=to)
+
+
+def test_address_must_start_with_slash():
+    with pytest.raises(ValueError, match="must start with '/'"):
+        send("facerig/ping", [])
+
+
+@pytest.fixture(scope="module")
+def server():
+    state = ControlState({"eyes": [[-4, 4], [-4, 4]], "mouth": [[-4, 4], [-4, 4]]}, SmoothingConfig(time_constant=0))
+    ctrl = OSCController("127.0.0.1:0", ControllerContext(state, lambda: {"ok": True}))
+    ctrl.start()
+    yield ctrl, state, f"{ctrl.address[0]}:{ctrl.address[1]}"
+    ctrl.stop()
+
+
+@pytest.mark.parametrize("tcp", [False, True])
+def test_ping_gets_pong(server, tcp):
+    _, _, to = server
+    assert send("/facerig/ping", [], to=to, tcp=tcp) == ("/facerig/pong", [])
+
+
+@pytest.mark.parametrize("tcp", [False, True])
+def test_status_reply_is_returned(server, tcp):
+    _, _, to = server
+    assert send("/facerig/status", [], to=to, tcp=tcp) == ("/facerig/status", ['{"ok": true}'])
+
+
+@pytest.mark.parametrize("tcp", [False, True])
+def test_message_without_reply_returns_none_after_timeout(server, tcp):
+    ctrl, state, to = server
+    t0 = time.monotonic()
+    assert send("/facerig/mouth/xy", ["1", "-0.5"], to=to, tcp=tcp, timeout=0.1) is None
+    assert time.monotonic() - t0 < 1.0
+    assert state.snapshot().targets["mouth"] == (1.0, -0.5)
+
+
+def _closed_port(kind):
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_nothing_listening_over_tcp():
+    with pytest.raises(FacerigError, match="nothing listening.*TCP"):
+        send("/facerig/ping", [], to=f"127.0.0.1:{_closed_port(socket.SOCK_STREAM)}", tcp=True)
+
+
+def test_nothing_listening_over_udp():
+    # Linux reports the ICMP port-unreachable to a connected UDP socket; elsewhere it is just no reply.
+    try:
+        assert send("/facerig/ping", [], to=f"127.0.0.1:{_closed_port(socket.SOCK_DGRAM)}", timeout=0.2) is None
+    except FacerigError as e:
+        assert "nothing listening" in str(e) and "UDP" in str(e)
