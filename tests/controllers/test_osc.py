@@ -9,12 +9,12 @@ import struct
 import time
 
 import pytest
-from facerig_controllers.osc import OSCController
 
 from facerig.control import ControlState, SmoothingConfig
 from facerig.controller import ControllerContext
 from facerig.errors import FacerigError
 from facerig.wire import osc
+from facerig_controllers.osc import OSCController
 
 BOUNDS = {"eyes": [[-4, 4], [-4, 4]], "mouth": [[-4, 4], [-4, 4]]}
 

@@ -8,11 +8,11 @@ import time
 import msgpack
 import pytest
 import zmq
-from facerig_controllers.zmq_control import ZMQPullController, ZMQSubController
 
 from facerig.control import ControlState, SmoothingConfig
 from facerig.controller import ControllerContext
 from facerig.errors import FacerigError
+from facerig_controllers.zmq_control import ZMQPullController, ZMQSubController
 
 BOUNDS = {"eyes": [[-4, 4], [-4, 4]], "mouth": [[-4, 4], [-4, 4]]}
 

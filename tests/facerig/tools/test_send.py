@@ -4,12 +4,12 @@ import socket
 import time
 
 import pytest
-from facerig_controllers.osc import OSCController
 
 from facerig.control import ControlState, SmoothingConfig
 from facerig.controller import ControllerContext
 from facerig.errors import FacerigError
 from facerig.tools.send import parse_arg, send
+from facerig_controllers.osc import OSCController
 
 
 @pytest.mark.parametrize("text,value", [
