@@ -189,3 +189,16 @@ def test_bad_flags_are_one_line_errors(tmp_path):
         assert len(lines) == 1, (args, res.stderr)
         assert needle in lines[0], (args, lines)
         assert "Traceback" not in res.stderr
+
+
+def test_a_port_in_use_is_one_clear_line(demo_server):
+    head, osc, pub, proc = demo_server
+    res = subprocess.run(
+        [sys.executable, "-m", "facerig", "serve", "--osc", f"127.0.0.1:{osc}", "--zmq-out", "none",
+         "--zmq-in", "none", "--zmq-pull", "none", "--frames", "1"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert res.returncode != 0
+    errors = [line for line in res.stderr.splitlines() if "error" in line]
+    assert len(errors) == 1 and f"127.0.0.1:{osc}" in errors[0] and "--osc" in errors[0], res.stderr
+    assert "Traceback" not in res.stderr

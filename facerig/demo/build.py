@@ -19,12 +19,16 @@ multi-view capture (§4):
 Latent meaning (axes aligned with the capture's parameters by an orthogonal rotation, which keeps the
 latents whitened):
 
-- ``eyes``: x is gaze, + towards the image's right (the viewer's right); y is openness, + wider open,
-  - closing (about -2 is shut).
-- ``mouth``: x is smile, + wider smile, - relaxed and narrower; y is opening, + jaw open (dark mouth
-  cavity), - lips closed over the teeth.
+- ``eyes``: x is gaze, + the irises move towards the image's right (the viewer's right), the captured
+  extremes at about +-1.6; y is openness, + wider (about +1 at the widest capture), - closing (the
+  photo's eyes sit near +0.5, shut near -2.2).
+- ``mouth``: x is smile, + broader smile with the corners up, - relaxed and narrower (captured extremes
+  near +-1.6); y is opening, + jaw open showing the dark mouth cavity (widest capture near +1.9),
+  - lips closing over the teeth (the photo's smile sits near -0.6, closed lips near -1).
 
-Latent 0 is the average of the captured expressions, close to the photo's own smiling face.
+Latent 0 is the average of the captured expressions, close to the photo's own smiling face.  Beyond
+about +-2 a linear model extrapolates: expressions exaggerate and blend (ghosting), as the paper's
+Fig. 13 shows for PCA.
 
 The mesh's deformation basis holds the leading PCA modes of all synthesised whole-mesh (proxy)
 deformations, each scaled to one standard deviation over the synthesised frames.
@@ -52,44 +56,51 @@ EYE_CHAINS = (
     ((33, 246, 161, 160, 159, 158, 157, 173, 133), (33, 7, 163, 144, 145, 153, 154, 155, 133)),
     ((263, 466, 388, 387, 386, 385, 384, 398, 362), (263, 249, 390, 373, 374, 380, 381, 382, 362)),
 )
-IRIS = ((468, (469, 471)), (473, (474, 476)))  # iris centre and its left/right edge points, per eye
 # Inner and outer lip contours, upper and lower, from the left mouth corner to the right one.
 INNER_UPPER = (78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308)
 INNER_LOWER = (78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308)
 OUTER_UPPER = (61, 185, 40, 39, 37, 0, 267, 269, 270, 409, 291)
 OUTER_LOWER = (61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291)
-MESH_VERTICES = 468  # the iris landmarks are used for the eyes' painting, not as mesh vertices
+# Mesh vertices: the 468 face landmarks, then per eye the iris centre and its left and right edge
+# points (the iris's top and bottom points sit on the lids).  Gaze moves the iris vertices, so gaze is
+# mostly geometry, which a linear model represents without ghosting.
+MESH_LANDMARKS = (*range(468), 468, 469, 471, 473, 474, 476)
+MESH_VERTICES = len(MESH_LANDMARKS)
+IRIS = ((468, (469, 470)), (471, (472, 473)))  # mesh indices: centre, (two edge points), per eye
 
 INTER_PUPIL_MM = 63.0  # an adult's typical pupil distance sets the scale of the photo
 UV_MARGIN = 0.03
 SKIN_FALLBACK = np.array([0.80, 0.62, 0.52])
+CAVITY_RIM, CAVITY_DEEP = np.array([0.42, 0.17, 0.16]), np.array([0.13, 0.04, 0.04])
+TONGUE, GUMS, LOWER_TEETH = np.array([0.58, 0.28, 0.27]), np.array([0.74, 0.42, 0.42]), np.array([0.68, 0.64, 0.58])
 
 # -- the virtual capture's settings (image pixels of the 512 x 512 photo unless noted) -----------------
 EYE_MEET = 0.25  # closed lids meet a quarter of the way up from the lower lid
 EYE_WIDEN = 0.30  # "wide open" raises the lids by this share of the closing travel
-GAZE_SHARE = 0.65  # the iris moves this share of its free play between the eye corners
+GAZE_SHARE = 0.5  # the iris moves this share of its free play between the eye corners
 JAW_DROP_PX = 9.0  # lower lip travel at full opening (~13 mm)
 LIPS_MEET = 0.65  # closing lips meet this far down the inner-lip gap
-SMILE_PX = (3.2, -1.8)  # corner travel (outwards, up) at full smile
-RELAX_PX = (-2.6, 1.4)  # corner travel (outwards, down) at full relax
-PROXY_SHARE = {"eyes": 0.5, "mouth": 0.6}  # share of the motion the proxy geometry carries
+SMILE_PX = (4.8, -2.6)  # corner travel (outwards, up) at full smile
+RELAX_PX = (-3.6, 1.8)  # corner travel (outwards, down) at full relax
+PROXY_SHARE = {"eyes": 0.75, "mouth": 0.75}  # share of the skin motion the proxy geometry carries
+EXACT_PROXY_SHARE = {"eyes": 0.85, "mouth": 1.0}  # and of the iris's shift / the lips closing
 SAMPLE_POWER = 1.5  # grid values |u|^p: more frames near the neutral face, as in real footage
 BASIS_MODES = 6
 
 
 @dataclass(frozen=True)
 class Face:
-    """The photo and its face: landmarks in pixels (x right, y down, z FaceMesh's: away from camera)."""
+    """The photo and its face: mesh points in pixels (x right, y down, z FaceMesh's: away from camera)."""
 
     photo: np.ndarray  # (H, W, 3) float64 in [0, 1]
-    landmarks: np.ndarray  # (478, 3) float64
+    points: np.ndarray  # (V, 3) float64, the landmarks in MESH_LANDMARKS
     triangles: np.ndarray  # (T, 3) int32, counter-clockwise seen from the camera
     mm_per_px: float
     centre: np.ndarray  # (3,) pixel-space point that becomes the mesh origin
 
     @property
     def xy(self) -> np.ndarray:
-        return self.landmarks[:MESH_VERTICES, :2]
+        return self.points[:, :2]
 
     def to_mesh(self, points_px: np.ndarray) -> np.ndarray:
         """Pixel-space points -> mesh millimetres: x right, y up, z towards the camera."""
@@ -103,8 +114,8 @@ class Face:
 # Public API
 # =======================================================================================================
 def build_demo_head(out: Path, size: int = 512, grid: int = 9, progress: bool = True) -> Path:
-    """Build the demo head into ``out`` (replaced if it exists): texture ``size`` square, a ``grid`` x
-    ``grid`` virtual capture per region.  Returns ``out``."""
+    """Build the demo head into ``out`` (its files and region models rewritten): a ``size`` square
+    texture and a ``grid`` x ``grid`` virtual capture per region.  Returns ``out``."""
     from tqdm import tqdm
 
     from facerig_plugins.pca import PCARegionModel
@@ -112,6 +123,7 @@ def build_demo_head(out: Path, size: int = 512, grid: int = 9, progress: bool = 
     if size < 64 or grid < 2:
         raise ValueError("size must be at least 64 and grid at least 2")
     out = Path(out)
+    shutil.rmtree(out / "regions", ignore_errors=True)  # no stale region models from an older build
     face = detect_face()
     uvs = uv_layout(face)
     sample = image_sampler(face.photo)
@@ -128,10 +140,10 @@ def build_demo_head(out: Path, size: int = 512, grid: int = 9, progress: bool = 
         params = _params(name, a, b)
         proxy = capture.proxy(name, params)
         patch = texmap.extract(rois[name], proxy[:, :2], lambda q, n=name, p=params: capture.look(n, p, q))
-        deformations.append(face.delta_to_mesh(proxy - face.landmarks[:MESH_VERTICES]))
+        deformations.append(face.delta_to_mesh(proxy - face.points))
         frames[name].append((a, b, patch, proxy))
 
-    vertices = face.to_mesh(face.landmarks[:MESH_VERTICES]).astype(np.float32)
+    vertices = face.to_mesh(face.points).astype(np.float32)
     regions = []
     for name in ("eyes", "mouth"):
         idx = vertices_in_roi(uvs, rois[name], size, size)
@@ -153,8 +165,6 @@ def build_demo_head(out: Path, size: int = 512, grid: int = 9, progress: bool = 
     )
     basis = deformation_basis(np.stack(deformations), BASIS_MODES)
     tex8 = np.clip(np.round(texture * 255.0), 0, 255).astype(np.uint8)
-    if out.exists():
-        shutil.rmtree(out / "regions", ignore_errors=True)
     save_head(out, spec, tex8, vertices, face.triangles, uvs, basis)
     return out
 
@@ -188,12 +198,12 @@ def detect_face() -> Face:
     from skimage import data
 
     rgb = data.astronaut()
-    landmarks = facemesh_landmarks(rgb)
+    points = facemesh_landmarks(rgb)[list(MESH_LANDMARKS)]
     photo = rgb.astype(np.float64) / 255.0
-    triangles = facemesh_triangles(landmarks[:MESH_VERTICES, :2])
-    ipd = np.linalg.norm(landmarks[IRIS[0][0], :2] - landmarks[IRIS[1][0], :2])
-    lo, hi = landmarks[:MESH_VERTICES].min(0), landmarks[:MESH_VERTICES].max(0)
-    return Face(photo, landmarks, triangles, INTER_PUPIL_MM / ipd, (lo + hi) / 2.0)
+    triangles = facemesh_triangles(points[:, :2])
+    ipd = np.linalg.norm(points[IRIS[0][0], :2] - points[IRIS[1][0], :2])
+    lo, hi = points.min(0), points.max(0)
+    return Face(photo, points, triangles, INTER_PUPIL_MM / ipd, (lo + hi) / 2.0)
 
 
 def facemesh_landmarks(rgb: np.ndarray) -> np.ndarray:
@@ -218,8 +228,9 @@ def facemesh_triangles(xy: np.ndarray) -> np.ndarray:
     FaceMesh ships its tessellation as an edge set.  A 3-clique is a face unless another vertex lies
     inside it in 2D (such cliques wrap around a vertex); a few genuine faces fail that test where the
     photo's projection folds, and are put back because they fill a hole of exactly their three edges.
-    The eye and mouth openings are holes in the tessellation; they get strips between the two lid /
-    lip contours, so the eyeballs and the mouth interior can be textured.
+    The eye and mouth openings are holes in the tessellation.  The mouth gets a strip between the
+    inner lips; each eye is zipped from both lids to the line through its iris points, so the eyeball
+    can be textured and the iris moved.
     """
     from mediapipe.python.solutions.face_mesh_connections import FACEMESH_TESSELATION
 
@@ -230,8 +241,9 @@ def facemesh_triangles(xy: np.ndarray) -> np.ndarray:
         neighbours.setdefault(b, set()).add(a)
     cliques = sorted({tuple(sorted((a, b, c))) for a, b in edges for c in neighbours[a] & neighbours[b]})
     faces, doubtful = [], []
+    face_xy = xy[:468]
     for tri in cliques:
-        (faces if not _encloses_vertex(xy, tri) else doubtful).append(tri)
+        (faces if not _encloses_vertex(face_xy, tri) else doubtful).append(tri)
     use = _edge_use(faces)
     for tri in doubtful:
         tri_edges = [tuple(sorted(e)) for e in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[0], tri[2]))]
@@ -239,8 +251,11 @@ def facemesh_triangles(xy: np.ndarray) -> np.ndarray:
             faces.append(tri)
             for e in tri_edges:
                 use[e] += 1
-    for upper, lower in (*EYE_CHAINS, (INNER_UPPER, INNER_LOWER)):
-        faces.extend(strip_triangles(upper, lower))
+    faces.extend(zip_triangles(INNER_UPPER, INNER_LOWER, xy))
+    for (upper, lower), (centre, edges) in zip(EYE_CHAINS, IRIS, strict=True):
+        a, b = sorted(edges, key=lambda v: abs(xy[v, 0] - xy[upper[0], 0]))  # a: nearer upper[0]
+        middle = (upper[0], a, centre, b, upper[-1])
+        faces.extend(zip_triangles(upper, middle, xy) + zip_triangles(middle, lower, xy))
     return orient_triangles(np.array(faces, dtype=np.int32), xy * np.array([1.0, -1.0]))
 
 
@@ -264,13 +279,26 @@ def _edge_use(faces: list[tuple[int, int, int]]) -> dict[tuple[int, int], int]:
     return use
 
 
-def strip_triangles(upper: Sequence[int], lower: Sequence[int]) -> list[tuple[int, int, int]]:
-    """Triangles between two contours that share their end points (lid margins, inner lips)."""
-    n = len(upper) - 1
-    tris = [(upper[0], lower[1], upper[1])]
-    for i in range(1, n - 1):
-        tris += [(upper[i], lower[i], lower[i + 1]), (upper[i], lower[i + 1], upper[i + 1])]
-    tris.append((upper[n - 1], lower[n - 1], upper[n]))
+def zip_triangles(first: Sequence[int], second: Sequence[int], xy: np.ndarray) -> list[tuple[int, int, int]]:
+    """Triangles between two polylines with the same end points, advancing along whichever is behind
+    (measured along the line between the end points)."""
+    axis = xy[first[-1]] - xy[first[0]]
+
+    def along(v: int) -> float:
+        return float((xy[v] - xy[first[0]]) @ axis / (axis @ axis))
+
+    i = j = 0
+    tris = []
+    while i < len(first) - 1 or j < len(second) - 1:
+        step_first = j == len(second) - 1 or (i < len(first) - 1 and along(first[i + 1]) <= along(second[j + 1]))
+        if step_first:
+            tri = (first[i], second[j], first[i + 1])
+            i += 1
+        else:
+            tri = (first[i], second[j], second[j + 1])
+            j += 1
+        if len(set(tri)) == 3:
+            tris.append(tri)
     return tris
 
 
@@ -365,11 +393,11 @@ def region_rois(face: Face, uvs: np.ndarray, size: int) -> dict[str, tuple[int, 
     eye_ids = sorted({v for chains in EYE_CHAINS for chain in chains for v in chain})
     lo, hi = px[eye_ids].min(0), px[eye_ids].max(0)
     height = hi[1] - lo[1]
-    eyes = _rect(lo - [0.10 * (hi - lo)[0], 1.1 * height], hi + [0.10 * (hi - lo)[0], 0.9 * height], size)
+    eyes = _rect(lo - [0.08 * (hi - lo)[0], 0.9 * height], hi + [0.08 * (hi - lo)[0], 0.55 * height], size)
     lip_ids = sorted(set(OUTER_UPPER) | set(OUTER_LOWER))
     lo, hi = px[lip_ids].min(0), px[lip_ids].max(0)
     width, height = hi - lo
-    mouth = _rect(lo - [0.14 * width, 0.45 * height], hi + [0.14 * width, 0.80 * height], size)
+    mouth = _rect(lo - [0.14 * width, 0.45 * height], hi + [0.14 * width, 1.3 * height], size)
     if eyes[1] + eyes[3] > mouth[1]:
         raise RuntimeError(f"eye and mouth regions overlap: {eyes} / {mouth}")
     return {"eyes": eyes, "mouth": mouth}
@@ -392,15 +420,14 @@ class TextureMap:
         self.covered = self.tri_id >= 0
         self.static: np.ndarray | None = None  # the neutral unwrap, once made
 
-    def image_points(self, mask: np.ndarray, vertex_xy: np.ndarray) -> np.ndarray:
-        """Image positions, through vertices at ``vertex_xy``, of the covered texels in ``mask``."""
-        tri = self.face.triangles[self.tri_id[mask]]
-        return np.einsum("nk,nkd->nd", self.bary[mask], vertex_xy[tri])
+    def image_points(self, tri_id: np.ndarray, bary: np.ndarray, vertex_xy: np.ndarray) -> np.ndarray:
+        """Image positions of texels (their triangles and weights) through vertices at ``vertex_xy``."""
+        return np.einsum("nk,nkd->nd", bary, vertex_xy[self.face.triangles[tri_id]])
 
     def unwrap(self, look: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
         """The full texture through the neutral mesh; texels off the mesh get the nearest edge colour."""
         tex = np.zeros((self.size, self.size, 3))
-        tex[self.covered] = look(self.image_points(self.covered, self.face.xy))
+        tex[self.covered] = look(self.image_points(self.tri_id[self.covered], self.bary[self.covered], self.face.xy))
         self.static = fill_outside(tex, self.covered)
         return self.static
 
@@ -409,12 +436,11 @@ class TextureMap:
         if self.static is None:
             raise RuntimeError("unwrap the static texture before extracting frames")
         x, y, w, h = roi
-        region = np.zeros((self.size, self.size), bool)
-        region[y : y + h, x : x + w] = True
-        mask = region & self.covered
-        tex = self.static.copy()  # texels off the mesh keep the static texture's fill
-        tex[mask] = look(self.image_points(mask, vertex_xy))
-        return np.clip(tex[y : y + h, x : x + w], 0.0, 1.0)
+        window = np.s_[y : y + h, x : x + w]
+        covered = self.covered[window]
+        patch = self.static[window].copy()  # texels off the mesh keep the static texture's fill
+        patch[covered] = look(self.image_points(self.tri_id[window][covered], self.bary[window][covered], vertex_xy))
+        return np.clip(patch, 0.0, 1.0)
 
 
 def fill_outside(texture: np.ndarray, covered: np.ndarray) -> np.ndarray:
@@ -427,8 +453,8 @@ def fill_outside(texture: np.ndarray, covered: np.ndarray) -> np.ndarray:
         return np.broadcast_to(SKIN_FALLBACK, texture.shape).copy()
     dist, (iy, ix) = ndimage.distance_transform_edt(~covered, return_indices=True)
     nearest = texture[iy, ix]
-    blurred = np.stack([ndimage.gaussian_filter(nearest[..., c], 6.0) for c in range(3)], -1)
-    t = np.clip(dist / 12.0, 0.0, 1.0)[..., None]
+    blurred = np.stack([ndimage.gaussian_filter(nearest[..., c], 10.0) for c in range(3)], -1)
+    t = np.clip(dist / 6.0, 0.0, 1.0)[..., None]
     out = np.where(covered[..., None], texture, (1 - t) * nearest + t * blurred)
     return out
 
@@ -490,23 +516,41 @@ def rasterize(
 def locate(points: np.ndarray, tri_xy: np.ndarray, depth: np.ndarray | None = None, cell: float = 0.25):
     """For arbitrary 2D points: the covering triangle (-1: none) and exact barycentric weights.
 
-    The triangles are rasterised on a fine grid around the points to find candidates; the weights are
-    then computed exactly, so the map a triangle defines is affine down to the point.
+    The triangles are rasterised on a grid around the points to find candidates.  A point that its
+    cell's triangle does not contain (it sits near an edge) is tested against the triangles of the
+    neighbouring cells, so the answer is exact, not quantised to the grid.
     """
     lo = np.floor(points.min(0)) - 1.0
     hi = np.ceil(points.max(0)) + 1.0
-    w, h = np.ceil((hi - lo) / cell).astype(int)
-    ids, _ = rasterize((tri_xy - lo) / cell, int(w), int(h), depth)
-    cells = np.floor((points - lo) / cell).astype(int)
-    t = ids[np.clip(cells[:, 1], 0, h - 1), np.clip(cells[:, 0], 0, w - 1)]
-    tri = tri_xy[np.maximum(t, 0)]
+    w, h = (int(v) for v in np.ceil((hi - lo) / cell))
+    ids, _ = rasterize((tri_xy - lo) / cell, w, h, depth)
+    col, row = np.floor((points - lo) / cell).astype(int).T
+    t = ids[np.clip(row, 0, h - 1), np.clip(col, 0, w - 1)]
+    lam = _barycentric(points, tri_xy[np.maximum(t, 0)])
+    doubtful = np.flatnonzero((t < 0) | (lam.min(1) < -1e-9))
+    if len(doubtful):
+        dr, dc = np.meshgrid([-1, 0, 1], [-1, 0, 1], indexing="ij")
+        cand = ids[np.clip(row[doubtful, None] + dr.ravel(), 0, h - 1), np.clip(col[doubtful, None] + dc.ravel(), 0, w - 1)]
+        pts = np.repeat(points[doubtful], cand.shape[1], axis=0)
+        lam_c = _barycentric(pts, tri_xy[np.maximum(cand.ravel(), 0)]).reshape(len(doubtful), -1, 3)
+        ok = (cand >= 0) & (lam_c.min(2) >= -1e-9)
+        key = np.einsum("nck,nck->nc", lam_c, depth[np.maximum(cand, 0)]) if depth is not None else lam_c.min(2)
+        best = np.where(ok, key, -np.inf).argmax(1)
+        found = ok[np.arange(len(doubtful)), best]
+        t[doubtful[found]] = cand[found, best[found]]
+        lam[doubtful[found]] = lam_c[found, best[found]]
+    return t, lam
+
+
+def _barycentric(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(N, 2) points in (N, 3, 2) triangles -> (N, 3) weights (degenerate triangles give garbage, finite)."""
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    det = np.where(np.abs(det) > 1e-12, det, 1.0)
+    det = np.where(np.abs(det) > 1e-12, det, 1e-12)
     dx, dy = points[:, 0] - a[:, 0], points[:, 1] - a[:, 1]
     l1 = (dx * (c[:, 1] - a[:, 1]) - dy * (c[:, 0] - a[:, 0])) / det
     l2 = ((b[:, 0] - a[:, 0]) * dy - (b[:, 1] - a[:, 1]) * dx) / det
-    return t, np.stack([1.0 - l1 - l2, l1, l2], 1)
+    return np.stack([1.0 - l1 - l2, l1, l2], 1)
 
 
 def image_sampler(image: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
@@ -524,19 +568,28 @@ def image_sampler(image: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
     return sample
 
 
-def polygon_sdf(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    """Signed distance from points to a closed polygon: negative inside."""
+def polygon_sdf(points: np.ndarray, polygon: np.ndarray, reach: float = 4.0) -> np.ndarray:
+    """Signed distance from points to a closed polygon, negative inside; exact up to ``reach`` outside
+    (farther points read ``reach``), which is all the soft masks here need and keeps it cheap."""
+    sd = np.full(len(points), reach)
+    lo, hi = polygon.min(0) - reach, polygon.max(0) + reach
+    near = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+    if len(near) == 0:
+        return sd
+    p = points[near]
     a = polygon[None, :, :]
     ab = np.roll(polygon, -1, axis=0)[None] - a
-    ap = points[:, None, :] - a
+    ap = p[:, None, :] - a
     t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-    dist = np.linalg.norm(ap - t[..., None] * ab, axis=-1).min(1)
+    off = ap - t[..., None] * ab
+    dist = np.sqrt((off * off).sum(-1).min(1))
     ay, by = a[..., 1], a[..., 1] + ab[..., 1]
-    py = points[:, None, 1]
+    py = p[:, None, 1]
     crosses = (ay > py) != (by > py)
     x_at = a[..., 0] + ab[..., 0] * (py - ay) / np.where(np.abs(ab[..., 1]) > 1e-12, ab[..., 1], 1e-12)
-    inside = (crosses & (points[:, None, 0] < x_at)).sum(1) % 2 == 1
-    return np.where(inside, -dist, dist)
+    inside = (crosses & (p[:, None, 0] < x_at)).sum(1) % 2 == 1
+    sd[near] = np.minimum(np.where(inside, -dist, dist), reach)
+    return sd
 
 
 # =======================================================================================================
@@ -588,7 +641,7 @@ class Rig:
     def __init__(self, face: Face) -> None:
         self.face = face
         self.adj = vertex_adjacency(face.triangles, MESH_VERTICES)
-        lm = face.landmarks
+        lm = face.points
         # Eyes: lids close onto a line a quarter up from the lower lid; corners stay.
         driven: dict[int, np.ndarray] = {}
         contour: set[int] = set()
@@ -600,6 +653,14 @@ class Rig:
                 driven[v] = _xy(meet - lm[v])
             driven[upper[0]] = driven[upper[-1]] = np.zeros(3)
         self.eye_close = harmonic_field(self.adj, driven, _far_from(self.adj, contour, 3))
+        # Gaze: the iris slides sideways, by a share of its free play between the eye corners.
+        self.gaze = np.zeros((MESH_VERTICES, 3))
+        self.gaze_px = []
+        for (upper, _), (centre, edges) in zip(EYE_CHAINS, IRIS, strict=True):
+            radius = np.mean([np.linalg.norm(lm[e, :2] - lm[centre, :2]) for e in edges])
+            half_width = 0.5 * np.linalg.norm(lm[upper[0], :2] - lm[upper[-1], :2])
+            self.gaze_px.append(GAZE_SHARE * max(half_width - radius, 0.0))
+            self.gaze[[centre, *edges], 0] = self.gaze_px[-1]
 
         # Mouth: the jaw drops (lower lip and chin down, a little back), corners a third of it.
         mouth_y = lm[list(INNER_UPPER + INNER_LOWER), 1].mean()
@@ -637,21 +698,48 @@ class Rig:
         self.relax = self._corners(corners, RELAX_PX, far)
 
     def _corners(self, corners: Sequence[int], move: tuple[float, float], far: set[int]) -> np.ndarray:
-        cx = self.face.landmarks[list(corners), 0].mean()
+        cx = self.face.points[list(corners), 0].mean()
         driven = {}
         for v in corners:
-            side = np.sign(self.face.landmarks[v, 0] - cx)
+            side = np.sign(self.face.points[v, 0] - cx)
             driven[v] = np.array([side * move[0], move[1], 0.0])
         return harmonic_field(self.adj, driven, far)
 
-    def displacement(self, region: str, params: dict[str, float]) -> np.ndarray:
-        """(V, 3) pixel-space displacement of the expression ``params`` of ``region``."""
+    def displacement(self, region: str, params: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+        """(V, 3) pixel-space displacement of the expression ``params`` of ``region``, in two parts:
+        skin motion, which the proxy follows smoothed and damped, and motion it follows as is (the
+        iris's shift; the lips closing, so a closed mouth leaves no sliver of mouth strip open)."""
         if region == "eyes":
             c = params["closure"]
-            return (c if c >= 0 else EYE_WIDEN * c) * self.eye_close
+            return (c if c >= 0 else EYE_WIDEN * c) * self.eye_close, params["gaze"] * self.gaze
         o, s = params["open"], params["smile"]
-        field = max(o, 0.0) * self.jaw_open + max(-o, 0.0) * self.lips_close
-        return field + max(s, 0.0) * self.smile + max(-s, 0.0) * self.relax
+        skin = max(o, 0.0) * self.jaw_open + max(s, 0.0) * self.smile + max(-s, 0.0) * self.relax
+        return skin, max(-o, 0.0) * self.lips_close
+
+
+def opening_polygon(points: np.ndarray, upper: Sequence[int], lower: Sequence[int]) -> np.ndarray:
+    """The closed outline between two contours sharing their corners, smoothed (Catmull-Rom) so the
+    painted masks follow a curve rather than the landmarks' straight segments."""
+    return np.concatenate([catmull_rom(points[list(upper), :2]), catmull_rom(points[list(lower), :2])[-2:0:-1]])
+
+
+def catmull_rom(chain: np.ndarray, steps: int = 4) -> np.ndarray:
+    """An open chain of points resampled ``steps`` times per segment along a Catmull-Rom spline."""
+    p = np.concatenate([chain[:1], chain, chain[-1:]])
+    t = (np.arange(steps) / steps)[:, None]
+    out = []
+    for i in range(1, len(p) - 2):
+        p0, p1, p2, p3 = p[i - 1], p[i], p[i + 1], p[i + 2]
+        out.append(0.5 * (2 * p1 + (p2 - p0) * t + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t**2
+                          + (3 * p1 - p0 - 3 * p2 + p3) * t**3))
+    out.append(chain[-1:])
+    return np.concatenate(out)
+
+
+def sorted_xy(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A polyline's x and y, ordered by x, for ``np.interp``."""
+    order = np.argsort(points[:, 0])
+    return points[order, 0], points[order, 1]
 
 
 def _xy(v: np.ndarray) -> np.ndarray:
@@ -671,15 +759,17 @@ class VirtualCapture:
         self.face = face
         self.rig = rig
         self.sample = sample
-        lm = face.landmarks
+        lm = face.points
         self.eyes = [self._eye(upper, lower, iris) for (upper, lower), iris in zip(EYE_CHAINS, IRIS, strict=True)]
-        self.inner_neutral = lm[list(INNER_UPPER + INNER_LOWER[-2:0:-1]), :2]
+        for eye, gaze_px in zip(self.eyes, rig.gaze_px, strict=True):
+            eye["gaze_px"] = gaze_px
+        self.inner_neutral = opening_polygon(lm, INNER_UPPER, INNER_LOWER)
 
     def _eye(self, upper, lower, iris) -> dict:
-        lm = self.face.landmarks
+        lm = self.face.points
         centre = lm[iris[0], :2]
         radius = float(np.mean([np.linalg.norm(lm[i, :2] - centre) for i in iris[1]]))
-        opening = lm[list(upper) + list(lower[-2:0:-1]), :2]
+        opening = opening_polygon(lm, upper, lower)
         # Sclera and iris colours from the photo's own pixels inside the opening.
         lo, hi = np.floor(opening.min(0)).astype(int), np.ceil(opening.max(0)).astype(int)
         rows, cols = np.mgrid[lo[1] : hi[1], lo[0] : hi[0]]
@@ -695,49 +785,56 @@ class VirtualCapture:
             sclera = bright.mean(0)
         iris_px = colours[inside & (r < radius * 0.8)]
         iris_colour = iris_px.mean(0) if len(iris_px) else np.array([0.3, 0.2, 0.15])
-        half_width = 0.5 * np.linalg.norm(lm[upper[0], :2] - lm[upper[-1], :2])
         return {
             "upper": upper, "lower": lower, "centre": centre, "radius": radius, "opening": opening,
-            "sclera": sclera, "iris": iris_colour, "play": max(half_width - radius, 0.0),
+            "sclera": sclera, "iris": iris_colour,
         }
 
     def proxy(self, region: str, params: dict[str, float]) -> np.ndarray:
         """(V, 3) pixel-space proxy vertices: neutral plus a damped, smoothed share of the motion."""
-        motion = self.rig.displacement(region, params)
-        return self.face.landmarks[:MESH_VERTICES] + PROXY_SHARE[region] * smooth_field(self.rig.adj, motion)
+        skin, exact = self.rig.displacement(region, params)
+        smooth = PROXY_SHARE[region] * smooth_field(self.rig.adj, skin)
+        return self.face.points + smooth + EXACT_PROXY_SHARE[region] * exact
 
     def look(self, region: str, params: dict[str, float], q: np.ndarray) -> np.ndarray:
         """Colours of the expression's image at pixel positions ``q`` (N, 2)."""
-        lm = self.face.landmarks[:MESH_VERTICES]
-        moved = lm + self.rig.displacement(region, params)
+        lm = self.face.points
+        moved = lm + sum(self.rig.displacement(region, params))
         tri = self.face.triangles
         t, lam = locate(q, moved[tri, :2], depth=-moved[tri, 2])
         src = np.einsum("nk,nkd->nd", lam, lm[tri[np.maximum(t, 0)], :2])
         src = np.where((t >= 0)[:, None], src, q)
         colour = self.sample(src)
+        # What shows through the moved lid / lip openings is painted, only where it shows.
         if region == "eyes":
             for eye in self.eyes:
-                opening = moved[list(eye["upper"]) + list(eye["lower"][-2:0:-1]), :2]
-                alpha = np.clip(-polygon_sdf(q, opening) / 0.6, 0.0, 1.0)[:, None]
-                if alpha.any():
-                    colour = (1 - alpha) * colour + alpha * self._eyeball(eye, q, params["gaze"])
+                opening = opening_polygon(moved, eye["upper"], eye["lower"])
+                alpha = np.clip(-polygon_sdf(q, opening, reach=0.5) / 0.6, 0.0, 1.0)
+                sel = np.flatnonzero(alpha > 0)
+                ball = self._eyeball(eye, q[sel], params["gaze"], moved[list(eye["upper"]), :2])
+                colour[sel] += alpha[sel, None] * (ball - colour[sel])
         else:
-            inner = moved[list(INNER_UPPER + INNER_LOWER[-2:0:-1]), :2]
-            alpha = np.clip(-polygon_sdf(q, inner) / 0.6, 0.0, 1.0)[:, None]
-            if alpha.any():
-                colour = (1 - alpha) * colour + alpha * self._mouth_interior(q, moved, inner)
+            inner = opening_polygon(moved, INNER_UPPER, INNER_LOWER)
+            alpha = np.clip(-polygon_sdf(q, inner, reach=0.5) / 0.6, 0.0, 1.0)
+            sel = np.flatnonzero(alpha > 0)
+            colour[sel] += alpha[sel, None] * (self._mouth_interior(q[sel], moved, inner) - colour[sel])
         return colour
 
-    def _eyeball(self, eye: dict, q: np.ndarray, gaze: float) -> np.ndarray:
+    def _eyeball(self, eye: dict, q: np.ndarray, gaze: float, lid: np.ndarray) -> np.ndarray:
         """The eyeball, fixed in the image: the photo's inside the neutral opening, sclera beyond, and
-        the iris moved by ``gaze`` (its old place painted over with sclera)."""
-        shift = np.array([gaze * GAZE_SHARE * eye["play"], 0.0])
+        the iris moved by ``gaze`` (its old place painted over with sclera).  Painted sclera is shaded
+        under the (moved) upper lid and towards the corners, as a real eyeball is."""
+        shift = np.array([gaze * eye["gaze_px"], 0.0])
         r = eye["radius"]
+        below_lid = q[:, 1] - np.interp(q[:, 0], *sorted_xy(lid))
+        across = (q[:, 0] - eye["centre"][0]) / max(eye["gaze_px"] / GAZE_SHARE + r, 1.0)
+        shade = (1.0 - 0.45 * np.exp(-np.maximum(below_lid, 0.0) / 1.2)) * (1.0 - 0.25 * np.minimum(across**2, 1.0))
+        sclera = shade[:, None] * eye["sclera"]
         inside = np.clip(1.0 - polygon_sdf(q, eye["opening"]) / 0.5, 0.0, 1.0)[:, None]
-        base = inside * self.sample(q) + (1 - inside) * eye["sclera"]
+        base = inside * self.sample(q) + (1 - inside) * sclera
         cover = np.clip((r + 0.7 - np.linalg.norm(q - eye["centre"], axis=1)) / 1.0, 0.0, 1.0)
         cover = (cover * min(1.0, abs(shift[0]) / 0.75))[:, None]
-        base = (1 - cover) * base + cover * eye["sclera"]
+        base = (1 - cover) * base + cover * sclera
         src = q - shift
         seen = np.clip(1.0 - polygon_sdf(src, eye["opening"]) / 0.5, 0.0, 1.0)[:, None]
         iris = seen * self.sample(src) + (1 - seen) * eye["iris"]
@@ -745,20 +842,31 @@ class VirtualCapture:
         return (1 - disc) * base + disc * iris
 
     def _mouth_interior(self, q: np.ndarray, moved: np.ndarray, inner: np.ndarray) -> np.ndarray:
-        """Upper teeth stay with the skull (the photo's, inside the neutral opening); below them a dark
-        cavity, darker inside, and a hint of the lower teeth riding on the lower lip."""
-        depth = np.clip(-polygon_sdf(q, inner) / 2.5, 0.0, 1.0)[:, None]
-        cavity = (1 - depth) * np.array([0.36, 0.14, 0.13]) + depth * np.array([0.09, 0.03, 0.03])
-        lower = moved[list(INNER_LOWER), :2]
-        lower0 = self.face.landmarks[list(INNER_LOWER), :2]
-        y_low = np.interp(q[:, 0], lower[:, 0], lower[:, 1])
-        y_low0 = np.interp(q[:, 0], lower0[:, 0], lower0[:, 1])
-        band = np.clip(0.3 * (y_low - y_low0), 0.0, 1.6)
-        above = y_low - q[:, 1]
-        teeth_low = np.clip(np.minimum(above / 0.4, (band - above) / 0.6), 0.0, 1.0)[:, None]
-        cavity = (1 - teeth_low) * cavity + teeth_low * np.array([0.66, 0.62, 0.56])
-        keep = np.clip(1.0 - polygon_sdf(q, self.inner_neutral) / 0.5, 0.0, 1.0)[:, None]
-        return keep * self.sample(q) + (1 - keep) * cavity
+        """The mouth behind the moved lips, fixed to the skull: the photo's upper teeth inside the
+        neutral opening, gums above them, below them a dark cavity (darker deeper in, a tongue at the
+        bottom) and a hint of the lower teeth riding on the lower lip."""
+        lm = self.face.points
+        x, y = q[:, 0], q[:, 1]
+        y_up0 = np.interp(x, lm[list(INNER_UPPER), 0], lm[list(INNER_UPPER), 1])
+        y_low0 = np.interp(x, lm[list(INNER_LOWER), 0], lm[list(INNER_LOWER), 1])
+        y_low = np.interp(x, moved[list(INNER_LOWER), 0], moved[list(INNER_LOWER), 1])
+
+        depth = np.clip(-polygon_sdf(q, inner) / 3.0, 0.0, 1.0)[:, None]
+        cavity = (1 - depth) * CAVITY_RIM + depth * CAVITY_DEEP
+        above_low = y_low - y  # distance above the moved lower lip
+        tongue = np.clip((1.0 - above_low / 2.5) * (y_low - y_low0 - 2.0) / 3.0, 0.0, 0.7)[:, None]
+        cavity = (1 - tongue) * cavity + tongue * TONGUE
+        band = np.clip(0.25 * (y_low - y_low0), 0.0, 1.4)
+        teeth_low = np.clip(np.minimum(above_low / 0.4, (band - above_low) / 0.5), 0.0, 1.0)[:, None]
+        cavity = (1 - teeth_low) * cavity + teeth_low * LOWER_TEETH
+        gum = np.clip((y_up0 - y) / 0.6, 0.0, 1.0)[:, None]
+        behind = (1 - gum) * cavity + gum * GUMS
+
+        # The photo's teeth, inside the neutral opening but clear of the lower lip's edge.
+        keep = np.clip(1.0 - polygon_sdf(q, self.inner_neutral) / 0.5, 0.0, 1.0)
+        clear = np.minimum(0.6, 0.3 * np.maximum(y_low - y_low0, 0.0))  # none in the neutral frame
+        keep = (keep * np.clip((y_low0 - clear - y) / 0.5 + (clear == 0), 0.0, 1.0))[:, None]
+        return keep * self.sample(q) + (1 - keep) * behind
 
 
 # =======================================================================================================
@@ -809,10 +917,10 @@ def demo_camera(vertices: np.ndarray, fov_y_deg: float = 25.0, fill: float = 0.8
     centre = (lo + hi) / 2.0
     extent = float(max(hi[0] - lo[0], hi[1] - lo[1]))
     distance = extent / fill / (2.0 * np.tan(np.radians(fov_y_deg) / 2.0)) + float(hi[2] - centre[2])
-    target = (float(centre[0]), float(centre[1]), float(centre[2]))
-    position = (target[0], target[1], target[2] + round(distance, 1))
+    target = tuple(round(float(c), 2) for c in centre)
+    position = (target[0], target[1], round(target[2] + float(distance), 1))
     return CameraSpec(fov_y_deg=fov_y_deg, position=position, target=target, up=(0.0, 1.0, 0.0),
-                      near=round(distance / 10.0, 1), far=round(distance * 4.0, 1))
+                      near=round(float(distance) / 10.0, 1), far=round(float(distance) * 4.0, 1))
 
 
 if __name__ == "__main__":

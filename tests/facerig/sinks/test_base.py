@@ -39,7 +39,7 @@ def test_put_never_blocks_and_drops_the_oldest():
         assert time.perf_counter() - t0 < 0.5  # generous: put() only appends under a lock
         sink.release.set()
         deadline = time.time() + 5
-        while sink.sent + sink.send_dropped < 3 and time.time() < deadline:
+        while 99 not in sink.got and time.time() < deadline:
             time.sleep(0.01)
         # The worker took one frame early; of the rest only the newest two survived the queue.
         assert sink.got[-2:] == [98, 99]
