@@ -78,7 +78,10 @@ class RegionModel(ABC):
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        umask = os.umask(0)
+        os.umask(umask)
         try:
+            os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; a model folder is ordinary data
             config = {
                 "plugin": self.plugin_name,
                 "class_name": type(self).__name__,
@@ -93,6 +96,8 @@ class RegionModel(ABC):
             (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
             tensors = {k: np.ascontiguousarray(v) for k, v in self._tensors().items()}
             save_file(tensors, str(tmp / WEIGHTS_FILE), metadata={"plugin": self.plugin_name})
+            for f in (CONFIG_FILE, WEIGHTS_FILE):
+                os.chmod(tmp / f, 0o666 & ~umask)
             old = None
             if path.exists():
                 old = path.with_name(f".{path.name}.old")

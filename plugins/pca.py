@@ -13,6 +13,11 @@ for one unit step along each latent axis.  Encoding is a least-squares fit in th
 and does not assume orthogonal rows, so the axes can be rotated (:meth:`PCARegionModel.rotated`) to give
 them a meaning without losing the whitening.
 
+A linear model extrapolates without limit: far outside the training frames' latents it produces
+garbage (over-bright eyes, lips through each other).  The model therefore keeps the training latents'
+extent and, unless ``extrapolate`` is set, decodes a latent outside it as the nearest point of that box
+widened by ``EXTENT_MARGIN``: pushing a slider further saturates instead of breaking the face.
+
 This module imports numpy only: no torch, no GL.
 """
 
@@ -25,6 +30,7 @@ import numpy as np
 from facerig.regions import RegionModel
 
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
+EXTENT_MARGIN = 0.15  # fraction of the training latents' range a decode may go beyond it
 _RANK_TOLERANCE = 1e-10  # eigenvalues this small, relative to the largest, are treated as zero
 
 
@@ -44,8 +50,13 @@ class PCARegionModel(RegionModel):
         basis_patch: np.ndarray,
         basis_vertices: np.ndarray,
         geometry_weight: float,
+        latent_extent: np.ndarray | None = None,
+        extrapolate: bool = False,
     ) -> None:
-        """Build from the arrays :meth:`fit` computes; raises ValueError naming the array at fault."""
+        """Build from the arrays :meth:`fit` computes; raises ValueError naming the array at fault.
+
+        ``latent_extent`` is the (D, 2) low/high of the training latents; None means unbounded.
+        """
         mean_patch = np.asarray(mean_patch, dtype=np.float32)
         mean_vertices = np.asarray(mean_vertices, dtype=np.float32)
         basis_patch = np.asarray(basis_patch, dtype=np.float32)
@@ -60,6 +71,16 @@ class PCARegionModel(RegionModel):
         self.patch_shape = (int(mean_patch.shape[0]), int(mean_patch.shape[1]))
         self.vertex_count = int(mean_vertices.shape[0])
         self.geometry_weight = float(geometry_weight)
+        self.extrapolate = bool(extrapolate)
+        if latent_extent is None:
+            latent_extent = np.tile(np.float32([-np.inf, np.inf]), (k, 1))
+        latent_extent = np.asarray(latent_extent, dtype=np.float32)
+        if latent_extent.shape != (k, 2) or np.any(latent_extent[:, 0] > latent_extent[:, 1]):
+            raise ValueError(f"latent_extent: expected ({k}, 2) low <= high, got {latent_extent.shape}")
+        self.latent_extent = latent_extent
+        margin = EXTENT_MARGIN * np.where(np.isfinite(latent_extent).all(1), latent_extent[:, 1] - latent_extent[:, 0], 0)
+        self._decode_lo = latent_extent[:, 0] - margin
+        self._decode_hi = latent_extent[:, 1] + margin
 
         self.mean_patch = mean_patch
         self.mean_vertices = mean_vertices
@@ -122,11 +143,13 @@ class PCARegionModel(RegionModel):
         components = (eigvecs.T @ data) / np.sqrt(eigvals)[:, None]  # orthonormal rows
         # A deterministic sign: the largest loading of every component is positive.
         peak = np.abs(components).argmax(axis=1)
-        components *= np.sign(components[np.arange(latent_dim), peak])[:, None]
+        signs = np.sign(components[np.arange(latent_dim), peak])
+        components *= signs[:, None]
 
         # Whitening: the population std of the scores along component k is sqrt(eigval_k / N), so a
         # decoder row of that length makes the latents unit-variance over the training frames.
         basis = components * np.sqrt(eigvals / n)[:, None]
+        scores = eigvecs * signs * np.sqrt(n)  # the training latents, (N, D), unit variance per axis
         split = tex.shape[1]
         return cls(
             mean_patch=mean_tex.reshape(patches.shape[1:]),
@@ -134,12 +157,15 @@ class PCARegionModel(RegionModel):
             basis_patch=basis[:, :split].reshape((latent_dim, *patches.shape[1:])),
             basis_vertices=(basis[:, split:] / w).reshape((latent_dim, *vertices.shape[1:])),
             geometry_weight=w,
+            latent_extent=_extent(scores),
         )
 
-    def rotated(self, rotation: np.ndarray) -> PCARegionModel:
+    def rotated(self, rotation: np.ndarray, training_latents: np.ndarray | None = None) -> PCARegionModel:
         """The same model with latents ``z' = rotation @ z``; an orthogonal rotation keeps them whitened.
 
         Used to give the axes a meaning (permute, flip, or align them with known expression parameters).
+        ``training_latents`` (N, D), in the unrotated axes, gives the rotated model its latent extent
+        (a rotated box is not a box, so the extent is recomputed from the latents themselves).
         """
         rotation = np.asarray(rotation, dtype=np.float64)
         k = self.latent_dim
@@ -153,6 +179,8 @@ class PCARegionModel(RegionModel):
             basis_patch=np.tensordot(rotation, self.basis_patch.astype(np.float64), axes=1),
             basis_vertices=np.tensordot(rotation, self.basis_vertices.astype(np.float64), axes=1),
             geometry_weight=self.geometry_weight,
+            latent_extent=None if training_latents is None else _extent(training_latents @ rotation.T),
+            extrapolate=self.extrapolate,
         )
 
     # -- the RegionModel interface --------------------------------------------------------------------
@@ -161,6 +189,8 @@ class PCARegionModel(RegionModel):
         z = np.asarray(z, dtype=np.float32)
         if z.ndim != 2 or z.shape[1] != self.latent_dim:
             raise ValueError(f"z: expected shape (N, {self.latent_dim}), got {z.shape}")
+        if not self.extrapolate:
+            z = np.clip(z, self._decode_lo, self._decode_hi)
         # An explicit sum over the few axes, not a matrix product: every row is computed the same way
         # whatever the batch size, so a batched decode equals single decodes bit for bit.
         patches = np.broadcast_to(self.mean_patch, (len(z), *self.mean_patch.shape)).copy()
@@ -191,7 +221,7 @@ class PCARegionModel(RegionModel):
         return (rhs @ self._gram_inv.T).astype(np.float32)
 
     def _config(self) -> dict[str, Any]:
-        return {"geometry_weight": self.geometry_weight}
+        return {"geometry_weight": self.geometry_weight, "extrapolate": self.extrapolate}
 
     def _tensors(self) -> dict[str, np.ndarray]:
         return {
@@ -199,6 +229,7 @@ class PCARegionModel(RegionModel):
             "mean_vertices": self.mean_vertices,
             "basis_patch": self.basis_patch,
             "basis_vertices": self.basis_vertices,
+            "latent_extent": self.latent_extent,
         }
 
     @classmethod
@@ -215,7 +246,14 @@ class PCARegionModel(RegionModel):
             basis_patch=tensors["basis_patch"],
             basis_vertices=tensors["basis_vertices"],
             geometry_weight=float(weight),
+            latent_extent=tensors.get("latent_extent"),
+            extrapolate=bool(config.get("extrapolate", False)),
         )
+
+
+def _extent(latents: np.ndarray) -> np.ndarray:
+    """(N, D) latents -> (D, 2) per-axis low and high."""
+    return np.stack([latents.min(0), latents.max(0)], axis=1).astype(np.float32)
 
 
 def _balancing_weight(tex_centred: np.ndarray, geo_centred: np.ndarray) -> float:

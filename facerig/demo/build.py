@@ -898,7 +898,7 @@ def orient_latents(model, patches: np.ndarray, vertices: np.ndarray, targets: np
     t = targets - targets.mean(0)
     t = t / np.maximum(t.std(0), 1e-12)
     u, _, vt = np.linalg.svd(t.T @ z)  # orthogonal Procrustes: rotation @ z ~ targets
-    return model.rotated(u @ vt)
+    return model.rotated(u @ vt, training_latents=z)
 
 
 def deformation_basis(deformations: np.ndarray, modes: int) -> np.ndarray:

@@ -204,3 +204,28 @@ def test_imports_numpy_only():
         "print(bad); sys.exit(1 if bad else 0)"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_decode_saturates_outside_the_training_latents(model, data):
+    patches, verts, _ = data
+    z = model.encode_batch(patches, verts)
+    lo, hi = z.min(0), z.max(0)
+    span = hi - lo
+    edge = hi + 0.15 * span
+    far = np.array([[4.0, 4.0]], np.float32)
+    assert np.all(edge < 4.0)
+    np.testing.assert_allclose(model.decode_batch(far)[1], model.decode_batch(edge[None])[1], atol=1e-5)
+    unbounded = type(model)(model.mean_patch, model.mean_vertices, model.basis_patch, model.basis_vertices,
+                            model.geometry_weight, model.latent_extent, extrapolate=True)
+    assert not np.allclose(unbounded.decode_batch(far)[1], model.decode_batch(far)[1])
+
+
+def test_saved_folder_has_ordinary_permissions(model, tmp_path):
+    import os
+    import stat
+
+    path = model.save(tmp_path / "m")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o777 & ~umask
+    assert stat.S_IMODE(os.stat(path / "model.safetensors").st_mode) == 0o666 & ~umask
