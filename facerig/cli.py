@@ -101,6 +101,18 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--tcp", action="store_true", help="send over TCP (SLIP framing) instead of UDP")
     se.add_argument("--timeout", type=_positive_float, default=0.5, help="how long to wait for a reply (s)")
 
+    pr = sub.add_parser("prepare", help="capture pipeline: videos of one performer -> head and region datasets",
+                        description="Track a performer's face in one or more videos (several videos are several "
+                                    "takes), fit the template, extract textures and write a dataset: DATASET/head/, "
+                                    "per-region arrays, manifest.json, report.json and figures. Resumable: run it "
+                                    "again to continue where it stopped.")
+    pr.add_argument("videos", nargs="+", metavar="VIDEO")
+    pr.add_argument("--out", required=True, metavar="DATASET", help="dataset folder (created or resumed)")
+    pr.add_argument("--rig", metavar="FILE", help="camera calibration (TOML) for synchronised multi-view takes")
+    pr.add_argument("--regions", metavar="FILE", help="region rectangles (default configs/regions.toml)")
+    pr.add_argument("--texture-size", type=_positive_int, default=512, help="texture width = height (default 512)")
+    pr.add_argument("--max-frames", type=_positive_int, help="use at most N frames per video (quick runs)")
+
     sub.add_parser("plugins", help="list region models, controllers and sinks, with any load error",
                    description="List every discovered plugin of the facerig.regions, facerig.controllers and "
                                "facerig.sinks entry-point groups, its distribution, and any load error.")
@@ -208,7 +220,13 @@ def cmd_plugins(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"serve": cmd_serve, "tap": cmd_tap, "send": cmd_send, "plugins": cmd_plugins}
+def cmd_prepare(args: argparse.Namespace) -> int:
+    from facerig.capture.prepare import run_cli
+
+    return run_cli(args.videos, args.out, args.rig, args.regions, args.texture_size, args.max_frames)
+
+
+COMMANDS = {"prepare": cmd_prepare, "serve": cmd_serve, "tap": cmd_tap, "send": cmd_send, "plugins": cmd_plugins}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
