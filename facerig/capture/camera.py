@@ -108,3 +108,17 @@ class PinholeCamera:
         """The camera's centre in world coordinates."""
         e = self.extrinsics
         return -e[:3, :3].T @ e[:3, 3]
+
+
+def pinhole_from_spec(spec, width: int, height: int) -> PinholeCamera:
+    """The OpenCV-convention camera equal to the renderer's view of a head ``CameraSpec``.
+
+    The renderer looks down -z with y up (OpenGL); OpenCV looks down +z with y down, hence the flip of y
+    and z after the look-at.  Both put pixel j's centre at j + 0.5, so the intrinsics follow directly.
+    """
+    from facerig.render import look_at
+
+    view = look_at(np.array(spec.position, float), np.array(spec.target, float), np.array(spec.up, float))
+    w2c = np.diag([1.0, -1.0, -1.0, 1.0]) @ view
+    f = (height / 2) / math.tan(math.radians(spec.fov_y_deg) / 2)
+    return PinholeCamera(width, height, f, f, width / 2, height / 2, world_to_camera=w2c)
