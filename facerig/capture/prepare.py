@@ -29,7 +29,7 @@ import numpy as np
 from facerig.capture import dataset as ds
 from facerig.capture.camera import PinholeCamera
 from facerig.capture.template import SEMANTIC_LANDMARKS, Template
-from facerig.capture.texture import TextureAccumulator, UVMap, unwrap
+from facerig.capture.texture import TextureAccumulator, UVMap, depth_buffer, unwrap
 from facerig.capture.video import ClipInfo, frames, probe
 from facerig.config import from_table, read_toml
 from facerig.errors import FacerigError
@@ -65,7 +65,7 @@ class RegionsConfig:
 class PrepareOptions:
     texture_size: int = 512
     fov_y_deg: float = 30.0  # assumed vertical field of view of a camera with unknown intrinsics
-    key_frames: int = 40  # registered expression shapes for the PCA deformation model
+    key_frames: int = 32  # registered expression shapes (+ the neutral: the paper's 33 meshes)
     deformation_modes: int = 20
     val_fraction: float = 0.15
     static_frames: int = 60  # frames averaged into the static texture
@@ -191,7 +191,7 @@ def prepare(
     progress: bool = True,
 ) -> dict:
     """Run (or resume) the capture pipeline; returns the report written to ``out/report.json``."""
-    from facerig.capture.geometry import DeformationModel, register, vertex_normals
+    from facerig.capture.geometry import EXPRESSION_WEIGHTS, DeformationModel, register, vertex_normals
     from facerig.capture.tracking import FaceTracker
 
     if rig_file is not None:
@@ -270,22 +270,23 @@ def prepare(
         sem = template.semantic
         neutral_fit = register(template.vertices, template.triangles, template.basis, target, normals,
                                (sem, target[sem]), fit_scale=True, fit_basis=True, fit_offsets=True)
-        # Back into template space: the performer's neutral shape in millimetres.
-        p = neutral_fit.pose
-        neutral = ((neutral_fit.vertices - p.translation) @ p.matrix) / p.scale
-        # Key frames across all clips, registered with rigid motion + offsets.
+        neutral = neutral_fit.shape  # the performer's neutral shape in template space (mm)
+        # Key frames across all clips, registered with rigid motion (and scale: a monocular capture's
+        # landmarks are in pixels, so a head nearer the camera looks larger) + Laplacian-regularised
+        # offsets.  Every template vertex is a FaceMesh landmark, so all of them are landmark
+        # correspondences: they see motion along the surface that point-to-plane distances cannot.
         pool = [(n, int(i)) for _, n in usable for i in np.flatnonzero(found[n])]
         pool_shapes = np.stack([template.landmarks_to_vertices(landmarks[n][i]) for n, i in pool])
         keys = choose_key_frames(pool_shapes, options.key_frames)
+        every = np.arange(len(neutral))
         shapes = [neutral]
         for k in bar(keys, len(keys), "registration"):
             n, i = pool[k]
             tgt = template.landmarks_to_vertices(landmarks_to_head_space(landmarks[n][i]))
             fit = register(neutral, template.triangles, np.zeros((0, *neutral.shape)), tgt,
-                           vertex_normals(tgt, template.triangles), (sem, tgt[sem]), fit_scale=True,
-                           fit_basis=False, fit_offsets=True)
-            q = fit.pose
-            shapes.append(((fit.vertices - q.translation) @ q.matrix) / q.scale)
+                           vertex_normals(tgt, template.triangles), (every, tgt), fit_scale=True,
+                           fit_basis=False, fit_offsets=True, weights=EXPRESSION_WEIGHTS, init=neutral_fit.pose)
+            shapes.append(fit.shape)
         deformation = DeformationModel.fit(np.stack(shapes), n_components=options.deformation_modes)
         deformation = replace(deformation, mean=neutral) if hasattr(deformation, "mean") else deformation
         deformation.save(model_path)
@@ -393,8 +394,9 @@ def prepare(
             if not tr["ok"][i]:
                 continue
             vc = tr["vertices_cam"][i].astype(np.float64)
+            zbuf = depth_buffer(vc, template.triangles, cam_of[name])
             for r, roi in rois.items():
-                tex, w = unwrap(rgb / 255.0, vc, template.triangles, cam_of[name], uvmap, roi=roi)
+                tex, w = unwrap(rgb / 255.0, vc, template.triangles, cam_of[name], uvmap, roi=roi, zbuf=zbuf)
                 x, y, rw, rh = roi
                 base = static[y : y + rh, x : x + rw]
                 a = np.clip(w / 0.25, 0.0, 1.0)[..., None]  # grazing or hidden texels fall back to the static
@@ -481,7 +483,7 @@ def crop_drift(track: dict[str, np.ndarray], template: Template, camera: Pinhole
         vc = track["vertices_cam"][i].astype(np.float64)
         px = camera.project_camera(vc)
         pts = track["landmarks"][i][lm_index, :2].astype(np.float64)
-        t, lam = locate(pts, px[template.triangles], depth=-vc[template.triangles, 2])
+        t, lam = locate(pts, px[template.triangles], depth=-vc[template.triangles, 2], cell=1.0)
         good = t >= 0
         texel = np.full((len(ids), 2), np.nan)
         texel[good] = np.einsum("nk,nkd->nd", lam[good], uv_px[template.triangles[t[good]]])

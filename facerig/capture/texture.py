@@ -49,6 +49,15 @@ def face_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def depth_buffer(vertices_cam: np.ndarray, triangles: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+    """(H, W) depth of the nearest surface per pixel (inf where there is none)."""
+    px = camera.project_camera(vertices_cam)
+    depth = vertices_cam[:, 2]
+    # rasterize keeps the largest key, so pass -depth to keep the nearest surface.
+    tri, bary = rasterize(px[triangles], camera.width, camera.height, depth=-depth[triangles])
+    return np.where(tri >= 0, np.einsum("hwk,hwk->hw", bary, depth[triangles[np.maximum(tri, 0)]]), np.inf)
+
+
 def unwrap(
     frame: np.ndarray,
     vertices_cam: np.ndarray,
@@ -57,20 +66,21 @@ def unwrap(
     uvmap: UVMap,
     roi: tuple[int, int, int, int] | None = None,
     depth_tolerance: float = 3.0,
+    zbuf: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unwrap ``frame`` (H, W, 3) float in [0, 1] through camera-space vertices into UV texels.
 
     Returns (texture (h, w, 3), weight (h, w)) for the whole texture or only ``roi``; weight is 0 where
     the texel is off the mesh, hidden or back-facing, else the cosine of its view angle.
     ``depth_tolerance`` is in mesh units (mm): how far behind the z-buffer a texel may lie and still count
-    as visible (it absorbs the z-buffer's sampling).
+    as visible (it absorbs the z-buffer's sampling).  Pass ``zbuf`` (:func:`depth_buffer`) to unwrap
+    several ROIs of one frame without rasterising it again.
     """
     h_img, w_img = frame.shape[:2]
-    px = camera.project_camera(vertices_cam)
-    depth = vertices_cam[:, 2]
-    # The frame's z-buffer: nearest surface per pixel (rasterize keeps the largest key, so pass -depth).
-    zb_tri, zb_bary = rasterize(px[triangles], w_img, h_img, depth=-depth[triangles])
-    zbuf = np.where(zb_tri >= 0, np.einsum("hwk,hwk->hw", zb_bary, depth[triangles[np.maximum(zb_tri, 0)]]), np.inf)
+    if (camera.width, camera.height) != (w_img, h_img):
+        raise ValueError(f"camera is {camera.width}x{camera.height}, frame {w_img}x{h_img}")
+    if zbuf is None:
+        zbuf = depth_buffer(vertices_cam, triangles, camera)
 
     tri_id, bary = uvmap.window(roi)
     out_shape = tri_id.shape
