@@ -99,6 +99,9 @@ class Renderer:
         ctx=None,
     ) -> None:
         self.ctx = ctx or create_context()
+        # The framebuffer bound before us; bound again on release so the context never keeps a deleted
+        # framebuffer bound (creating the next framebuffer would then fail with GL_INVALID_OPERATION).
+        self._previous_fbo = self.ctx.fbo if self.ctx.fbo is not None else self.ctx.detect_framebuffer(0)
         self.width, self.height = size
         self.triangles = np.ascontiguousarray(triangles, dtype=np.int32)
         self.vertex_count = len(uvs)
@@ -185,6 +188,7 @@ class Renderer:
         return target
 
     def release(self) -> None:
+        self._previous_fbo.use()
         for obj in (self.vao, self.vbo, self.uvbo, self.ibo, self.fbo, self.texture):
             if obj is not None:
                 obj.release()

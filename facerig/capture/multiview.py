@@ -17,17 +17,25 @@ Energy (8) over the labels ``c[t, i]`` (camera of triangle ``i`` in frame ``t``)
 
 The graph holds every triangle of every frame: spatial edges between triangles sharing a mesh edge in
 one frame, temporal edges between a triangle and itself in the next frame.  It is solved with gco's
-alpha expansion on integers: costs times :data:`COST_SCALE`, rounded; "infinite" is :data:`INFINITE`.
-With ``pairwise="exact"`` (the default) every spatial edge carries its own label-pair costs (a gco smooth
-cost callback, with the costs made an exact integer metric after rounding, which alpha expansion
-requires), so nothing is approximated beyond the rounding.  ``pairwise="potts"`` is the faster
-approximation that gco's weighted general graph takes directly: one Potts matrix, each spatial edge
-weighted by the mean of its colour differences over the camera pairs.
+alpha expansion on integers: costs times :data:`COST_SCALE`, rounded; "infinite" is :data:`INFINITE`
+(pairwise terms are capped at ``INFINITE / 8``, so no neighbourhood can make an occluded camera pay).
+With ``pairwise="exact"`` (the default) every spatial edge carries its own label-pair costs through a
+gco smooth-cost callback (per-edge weights 1); after rounding the costs are replaced by their metric
+closure (shortest paths between labels, changing a cost by at most the rounding), because expansion
+needs a metric and gco aborts the process otherwise.  Nothing else is approximated.  ``pairwise="potts"``
+is the faster approximation gco's weighted general graph takes directly: one Potts matrix, each spatial
+edge weighted by the mean of its colour integrals over the camera pairs (exact for two cameras).
+Approximations in the terms themselves: a camera "sees" a triangle when >= ``min_visible`` of its
+sample points are unoccluded (partly hidden triangles count as occluded, the area is not weighted by the
+fraction); the edge colours are sampled wherever the edge projects, occluded there or not.
 
 :func:`assemble_texture` samples each texel from its triangle's camera (UV barycentrics -> 3D point ->
-projection -> cubic spline sample) and then solves a Poisson problem over the covered texels: inside a
-camera's patch the guidance gradient is that camera's, across a seam it is the mean of both cameras'
-gradients, and texels on the border of the covered region are held at their sampled colour.
+projection -> cubic spline sample) and then solves a Poisson problem (least squares on texel
+differences, Pérez et al. 2003) over the texture's UV layout: inside a camera's patch the guidance
+gradient is that camera's own, across a seam it is the mean of both cameras' gradients (each camera
+sampled on both sides), and texels next to the layout's border are held at their sampled colour, which
+anchors the absolute level.  The matrix depends on the layout only and its factorisation is cached, so a
+sequence factorises once per texture size.
 """
 
 from __future__ import annotations
@@ -429,32 +437,59 @@ def _neighbour_pairs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return p, q, border
 
 
-def poisson_blend(
-    colours: np.ndarray, mask: np.ndarray, p: np.ndarray, q: np.ndarray, guidance: np.ndarray, border: np.ndarray
-) -> np.ndarray:
-    """Least squares over the texels in ``mask``: sum over pairs (f_p - f_q - guidance)^2 plus, per missing
-    neighbour, (f_p - colours_p)^2 (the border held at its samples).  Returns the (H, W, 3) solution."""
-    import scipy.sparse as sp
-    from scipy.sparse.linalg import spsolve
+_FACTOR_CACHE: dict[bytes, object] = {}  # mask digest -> sparse LU of its Poisson matrix
+_FACTOR_CACHE_SIZE = 4
 
+
+def _poisson_factor(mask: np.ndarray, p: np.ndarray, q: np.ndarray, border: np.ndarray):
+    """The LU factors of the Poisson matrix, which depends on the mask only: a sequence whose covered
+    texels do not change factorises once (the factorisation is most of the cost: ~2 s at 512^2)."""
+    import hashlib
+
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    key = hashlib.sha1(np.packbits(mask).tobytes() + repr(mask.shape).encode()).digest()
+    if key in _FACTOR_CACHE:
+        return _FACTOR_CACHE[key]
     h, w = mask.shape
     flat = mask.ravel()
     m = int(flat.sum())
     unknown = np.full(h * w, -1, np.int64)
     unknown[flat] = np.arange(m)
-    col = colours.reshape(-1, 3)
     up, uq = unknown[p], unknown[q]
+    # 1e-8: a component with no border at all (impossible on a bounded grid) would still be solvable.
     diag = np.bincount(up, minlength=m) + np.bincount(uq, minlength=m) + border[flat] + 1e-8
-    rhs = col[flat] * border[flat][:, None]
-    for k in range(3):
-        rhs[:, k] += np.bincount(up, guidance[:, k], minlength=m) - np.bincount(uq, guidance[:, k], minlength=m)
     off = -np.ones(len(up))
     a = sp.coo_matrix(
         (np.concatenate([off, off, diag]), (np.concatenate([up, uq, np.arange(m)]), np.concatenate([uq, up, np.arange(m)]))),
         shape=(m, m),
     ).tocsc()
+    lu = splu(a)
+    while len(_FACTOR_CACHE) >= _FACTOR_CACHE_SIZE:
+        _FACTOR_CACHE.pop(next(iter(_FACTOR_CACHE)))
+    _FACTOR_CACHE[key] = lu
+    return lu
+
+
+def poisson_blend(
+    colours: np.ndarray, mask: np.ndarray, p: np.ndarray, q: np.ndarray, guidance: np.ndarray, border: np.ndarray
+) -> np.ndarray:
+    """Least squares over the texels in ``mask``: sum over pairs (f_p - f_q - guidance)^2 plus, per missing
+    neighbour, (f_p - colours_p)^2 (the border held at its samples).  Returns the (H, W, 3) solution.
+    ``p, q, border`` come from :func:`_neighbour_pairs` of ``mask``."""
+    h, w = mask.shape
+    flat = mask.ravel()
+    m = int(flat.sum())
+    unknown = np.full(h * w, -1, np.int64)
+    unknown[flat] = np.arange(m)
+    up, uq = unknown[p], unknown[q]
+    col = colours.reshape(-1, 3)
+    rhs = col[flat] * border[flat][:, None]
+    for k in range(3):
+        rhs[:, k] += np.bincount(up, guidance[:, k], minlength=m) - np.bincount(uq, guidance[:, k], minlength=m)
     out = np.zeros((h * w, 3))
-    out[flat] = spsolve(a, rhs).reshape(m, 3)
+    out[flat] = _poisson_factor(mask, p, q, border).solve(rhs)
     return out.reshape(h, w, 3)
 
 
@@ -508,10 +543,22 @@ def assemble_texture(
     if not poisson or len(np.unique(texel_label[texels])) < 2:
         return colours, mask
 
-    p, q, border = _neighbour_pairs(mask)
+    # The Poisson domain is the whole UV layout, so its matrix (and factorisation) is the same in every
+    # frame.  Texels of unlabelled triangles take their nearest labelled colour and that fill's own
+    # gradients as guidance: integrable, so a hole neither pulls on its surroundings nor is blended
+    # (a seam running through a hole keeps its step there); holes are masked out of the result.
+    domain = (tri_id >= 0).reshape(size, size)
+    if not np.array_equal(domain, mask):
+        from scipy import ndimage
+
+        _, (iy, ix) = ndimage.distance_transform_edt(~mask, return_indices=True)
+        hole = domain & ~mask
+        colours[hole] = colours[iy[hole], ix[hole]]
+    p, q, border = _neighbour_pairs(domain)
     flat_col = colours.reshape(-1, 3)
     guidance = flat_col[p] - flat_col[q]
-    seam = np.flatnonzero(texel_label[p] != texel_label[q])
+    lp, lq = texel_label[p], texel_label[q]
+    seam = np.flatnonzero((lp >= 0) & (lq >= 0) & (lp != lq))
     if len(seam):
         # Across a seam the guidance is the mean of both cameras' gradients between p and q.
         pos = np.full(size * size, -1, np.int64)
@@ -527,7 +574,7 @@ def assemble_texture(
             if sel.any():
                 b_at_p[sel] = sample(int(cam), points[pos[ps[sel]]])
         guidance[seam] = 0.5 * ((flat_col[ps] - a_at_q) + (b_at_p - flat_col[qs]))
-    blended = poisson_blend(colours, mask, p, q, guidance, border)
+    blended = poisson_blend(colours, domain, p, q, guidance, border)
     return np.clip(blended, 0.0, 1.0) * mask[..., None], mask
 
 

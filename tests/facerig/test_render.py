@@ -43,3 +43,13 @@ def test_moving_vertices_moves_pixels(synthetic_head, gl_context):
     b = r.render(shifted)
     assert np.abs(a.astype(int) - b).sum() > 1000
     r.release()
+
+
+def test_renderers_can_come_and_go_on_one_context(synthetic_head, gl_context):
+    head = load_head(synthetic_head)
+    for samples in (0, 4, 0, 4):
+        r = Renderer(head.triangles, head.uvs, head.spec.camera, (32, 32), samples=samples, ctx=gl_context)
+        r.set_texture(head.texture)
+        r.render(head.vertices)
+        r.release()
+        assert gl_context.error == "GL_NO_ERROR"

@@ -309,6 +309,21 @@ def test_single_camera(scene, layout):
         mv.assemble_texture(one[0].vertices, tpl.triangles, tpl.uvs, cams, one[0].images, labels[0], SIZE)
 
 
+def test_unlabelled_triangles_are_masked_out(scene, layout):
+    tpl, gt, cams, frames = scene
+    f = frames[2]
+    labels = mv.select_cameras(frames[2:3], tpl.triangles, cams, lam=LAM, eta=0.0)[0].copy()
+    labels[::7] = -1  # pretend no camera saw every 7th triangle
+    tex, mask = mv.assemble_texture(f.vertices, tpl.triangles, tpl.uvs, cams, f.images, labels, SIZE, layout=layout)
+    lt = texel_labels(layout, labels)
+    np.testing.assert_array_equal(mask, lt >= 0)
+    assert np.all(tex[~mask] == 0)
+    assert np.abs(tex - gt)[mask].mean() < 0.006
+    # The Poisson matrix depends on the UV layout only: the same answer from a cached factorisation.
+    again, _ = mv.assemble_texture(f.vertices, tpl.triangles, tpl.uvs, cams, f.images, labels, SIZE, layout=layout)
+    np.testing.assert_allclose(again, tex, atol=1e-12)
+
+
 def write_figures(figures_dir: Path) -> None:
     """The experiment of these tests, its figures written to ``figures_dir``."""
     tpl, gt, cams, frames = make_scene()
