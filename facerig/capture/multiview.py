@@ -40,6 +40,7 @@ sequence factorises once per texture size.
 
 from __future__ import annotations
 
+import array
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -345,11 +346,14 @@ def select_cameras(
             spatial = _metric_closure(spatial.reshape(-1, n_cam, n_cam)).reshape(spatial.shape)
             if len(edges):
                 g.set_all_neighbors(edges[:, 0], edges[:, 1], np.ones(len(edges), np.intc))
-            table = spatial.tolist()  # nested lists: the callback runs ~10^5-10^6 times
+            # The callback runs ~10^5 times per frame: a flat int32 array.array (4 bytes a cost, Python
+            # ints on indexing) and a dict from a frame's triangle pair to its edge's offset in it.
+            table = array.array("i", spatial.astype(np.int32).ravel().tobytes())
+            cc = n_cam * n_cam
             index = {}
             for e, (i, j) in enumerate(pairs.tolist()):
-                index[(i, j)] = e
-                index[(j, i)] = e
+                index[(i, j)] = index[(j, i)] = e * cc
+            frame_stride = len(pairs) * cc
 
             def cost(s1: int, s2: int, l1: int, l2: int) -> int:
                 if l1 == l2:
@@ -358,7 +362,7 @@ def select_cameras(
                 if d == n or d == -n:
                     return temporal
                 f, i = divmod(s1, n)
-                return table[f][index[(i, s2 - f * n)]][l1][l2]
+                return table[f * frame_stride + index[(i, s2 - f * n)] + l1 * n_cam + l2]
 
             g.set_smooth_cost_function(cost)
         else:
@@ -438,12 +442,13 @@ def _neighbour_pairs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
 
 _FACTOR_CACHE: dict[bytes, object] = {}  # mask digest -> sparse LU of its Poisson matrix
-_FACTOR_CACHE_SIZE = 4
+_FACTOR_CACHE_SIZE = 2  # a 1024^2 layout's factors take ~630 MB
 
 
 def _poisson_factor(mask: np.ndarray, p: np.ndarray, q: np.ndarray, border: np.ndarray):
     """The LU factors of the Poisson matrix, which depends on the mask only: a sequence whose covered
-    texels do not change factorises once (the factorisation is most of the cost: ~2 s at 512^2)."""
+    texels do not change factorises once.  Factorising takes ~0.7 s and 120 MB at 512^2, ~7 s and 630 MB
+    at 1024^2; a solve then takes 0.04 s / 0.2 s."""
     import hashlib
 
     import scipy.sparse as sp
@@ -465,7 +470,8 @@ def _poisson_factor(mask: np.ndarray, p: np.ndarray, q: np.ndarray, border: np.n
         (np.concatenate([off, off, diag]), (np.concatenate([up, uq, np.arange(m)]), np.concatenate([uq, up, np.arange(m)]))),
         shape=(m, m),
     ).tocsc()
-    lu = splu(a)
+    # Symmetric positive definite: minimum degree on A + A^T, no pivoting (half COLAMD's fill).
+    lu = splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     while len(_FACTOR_CACHE) >= _FACTOR_CACHE_SIZE:
         _FACTOR_CACHE.pop(next(iter(_FACTOR_CACHE)))
     _FACTOR_CACHE[key] = lu
@@ -590,14 +596,13 @@ def render_view(
     camera: PinholeCamera,
     background: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """A textured mesh as ``camera`` sees it, unlit and two-sided, with facerig.raster -> ((H, W, 3) float,
-    (H, W) coverage).  Perspective-correct UVs, bilinear texture lookup (row 0 = v 1): exactly the
+    """A textured mesh (texture uint8 or float in [0, 1]) as ``camera`` sees it, unlit and two-sided, with
+    facerig.raster -> ((H, W, 3) float, (H, W) coverage).  Perspective-correct UVs, bilinear texture lookup (row 0 = v 1): exactly the
     projection :func:`assemble_texture` inverts, for synthetic ground truth."""
     v = np.asarray(vertices_world, dtype=np.float64)
     tri = np.asarray(triangles, dtype=np.int64)
-    tex = np.asarray(texture, dtype=np.float64)
-    if tex.dtype.kind in "ui" or tex.max(initial=0) > 1.0:
-        tex = tex / 255.0
+    tex = np.asarray(texture)
+    tex = tex / 255.0 if tex.dtype == np.uint8 else tex.astype(np.float64)
     xy, z = camera.project(v)
     ahead = (z[tri] > 1.0).all(1)
     inv_z = 1.0 / np.maximum(z, 1e-9)
