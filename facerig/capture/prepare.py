@@ -194,10 +194,15 @@ def prepare(
     from facerig.capture.geometry import EXPRESSION_WEIGHTS, DeformationModel, register, vertex_normals
     from facerig.capture.tracking import FaceTracker
 
-    if rig_file is not None:
-        raise FacerigError("--rig: synchronised multi-view takes are prepared through facerig.capture.multiview "
-                           "in this version; the CLI path is single-camera only")
     started = time.time()
+    rig = None
+    if rig_file is not None:
+        from facerig.capture.rig import load_rig
+
+        rig = load_rig(rig_file)
+        if len(rig) != len(videos):
+            raise FacerigError(f"--rig {rig_file}: {len(rig)} cameras but {len(videos)} videos; a multi-view take "
+                               f"is one video per camera, in the rig's order")
     bar = _tqdm_progress if progress else _no_progress
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -249,6 +254,19 @@ def prepare(
             if gaps:
                 log.warning("%s: no face in %d of %d frames (flagged, left out)", info.path, gaps, len(found[name]))
     usable = [(i, n) for i, n in zip(infos, names, strict=True) if found[n].any()]
+    views: list[ClipInfo] = []
+    if rig is not None:
+        # A synchronised take: the first camera's video is tracked, every camera contributes texture.
+        if len(infos) != len(rig):
+            raise FacerigError("--rig: every video of the take must be readable: " + "; ".join(problems))
+        for info, cam in zip(infos, rig, strict=True):
+            if (info.width, info.height) != (cam.width, cam.height):
+                raise FacerigError(f"--rig: {info.path} is {info.width}x{info.height}, its camera says "
+                                   f"{cam.width}x{cam.height}")
+        views = infos
+        usable = [(i, n) for i, n in usable if i is infos[0]]
+        if not usable:
+            raise FacerigError(f"no face found in the reference view {infos[0].path}")
     if not usable:
         raise FacerigError("no face found in any video: " + "; ".join(problems))
 
@@ -303,7 +321,7 @@ def prepare(
         if work.fresh(f"tracking/{name}", sig, path):
             tracks[name] = ds.load_arrays(path)
             continue
-        camera = PinholeCamera.from_fov(info.width, info.height, options.fov_y_deg)
+        camera = _tracking_camera(info, rig, options)
         tracker = FaceTracker(deformation.mean, deformation.basis, deformation.stddev, template.triangles, camera)
         n_frames = len(found[name])
         k = deformation.basis.shape[0]
@@ -335,7 +353,10 @@ def prepare(
         work.done(f"tracking/{name}", sig)
 
     # 4. textures: static texture, then region patches per tracked frame -------------------------------------
-    cam_of = {n: PinholeCamera.from_fov(i.width, i.height, options.fov_y_deg) for i, n in usable}
+    cam_of = {n: _tracking_camera(i, rig, options) for i, n in usable}
+    if rig is not None:
+        return _finish_multiview(out, work, usable, views, rig, tracks, found, template, deformation, neutral,
+                                 rois, region_vertices, uvmap, options, problems, infos, started, bar)
     static_path = head_dir / "texture.png"
     sig_tex = _signature([work.state.get(f"tracking/{n}") for _, n in usable], size, options.static_frames)
     if work.fresh("static_texture", sig_tex, static_path, head_dir / "head.toml"):
@@ -437,6 +458,119 @@ def prepare(
             "p95": round(float(np.percentile(drift, 95)), 4) if len(drift) else None,
             "max": round(float(drift.max()), 4) if len(drift) else None,
         },
+        "seconds": round(time.time() - started, 1),
+    }
+    ds.atomic_write_text(out / "report.json", json.dumps(report, indent=1) + "\n")
+    write_figures(out, manifest, tracks, usable)
+    return report
+
+
+def _tracking_camera(info: ClipInfo, rig, options: PrepareOptions) -> PinholeCamera:
+    """The camera tracking works in: the rig's reference camera without its extrinsics, else an assumed fov."""
+    if rig is None:
+        return PinholeCamera.from_fov(info.width, info.height, options.fov_y_deg)
+    c = rig[0]
+    return PinholeCamera(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
+
+
+def _frames_of_take(views: list[ClipInfo]):
+    """Frames of all views in lockstep (a synchronised take ends with its shortest video)."""
+    iters = [frames(v.path) for v in views]
+    while True:
+        batch = []
+        for it in iters:
+            try:
+                batch.append(next(it))
+            except StopIteration:
+                return
+        yield batch
+
+
+def _finish_multiview(out, work, usable, views, rig, tracks, found, template, deformation, neutral, rois,
+                      region_vertices, uvmap, options, problems, infos, started, bar, window: int = 25) -> dict:
+    """Textures from every camera of a take: per-triangle camera choice (graph cut with the temporal term,
+    over windows of ``window`` frames), assembled with Poisson seams; then the same dataset and report."""
+    from facerig.capture.multiview import assemble_texture, camera_switches, select_cameras, uv_layout
+
+    size = options.texture_size
+    _, name = usable[0]
+    tr = tracks[name]
+    to_world = np.linalg.inv(rig[0].extrinsics)
+    ok = np.flatnonzero(tr["ok"])
+    layout = uv_layout(template.triangles, template.uvs, size)
+    per_region = {r: [] for r in rois}
+    acc = TextureAccumulator(size)
+    switches = 0
+    buffer: list[tuple[int, np.ndarray, np.ndarray]] = []
+    prev_labels = None
+
+    def flush() -> None:
+        nonlocal switches, prev_labels
+        if not buffer:
+            return
+        labels = select_cameras([(v, imgs) for _, v, imgs in buffer], template.triangles, rig)
+        switches += camera_switches(labels) + (0 if prev_labels is None else int((labels[0] != prev_labels).sum()))
+        prev_labels = labels[-1]
+        for (_, v, imgs), lab in zip(buffer, labels, strict=True):
+            tex, mask = assemble_texture(v, template.triangles, template.uvs, rig, imgs, lab, size, layout=layout)
+            acc.add(tex, mask.astype(float))
+            for r, (x, y, w, h) in rois.items():
+                per_region[r].append(tex[y : y + h, x : x + w])
+        buffer.clear()
+
+    for i, batch in enumerate(bar(_frames_of_take(views), len(tr["ok"]), "multi-view textures")):
+        if i >= len(tr["ok"]):
+            break
+        if not tr["ok"][i]:
+            continue
+        vc = tr["vertices_cam"][i].astype(np.float64)
+        world = vc @ to_world[:3, :3].T + to_world[:3, 3]
+        buffer.append((i, world, [b.astype(np.float64) / 255.0 for b in batch]))
+        if len(buffer) >= window:
+            flush()
+    flush()
+    static = acc.result(uvmap.covered)
+    head_dir = out / "head"
+    write_head(head_dir, static, neutral, deformation.basis, template)
+    # Region patches: texels no camera saw take the static texture.
+    shapes = deformation.mean[None] + np.einsum("nk,kvd->nvd", np.nan_to_num(tr["coeffs"][ok]), deformation.basis)
+    for r, patches in per_region.items():
+        x, y, w, h = rois[r]
+        base = static[y : y + h, x : x + w]
+        arr = np.stack([np.where(p.sum(-1, keepdims=True) > 0, p, base) for p in patches]) if patches else \
+            np.zeros((0, h, w, 3))
+        ds.save_arrays(out / "regions" / r / f"{name}.safetensors", {
+            "patches": (np.clip(arr, 0, 1) * 255 + 0.5).astype(np.uint8),
+            "vertices": shapes[:, region_vertices[r]].astype(np.float32),
+            "frame": ok[: len(arr)].astype(np.int32),
+        })
+    manifest = ds.Manifest(
+        texture_size=size,
+        regions=[ds.RegionEntry(n, list(rois[n]), region_vertices[n].tolist()) for n in rois],
+        clips=[ds.ClipEntry(name, str(usable[0][0].path), usable[0][0].fps, usable[0][0].width,
+                            usable[0][0].height, len(found[name]))],
+    )
+    for i in range(len(tr["ok"])):
+        reason = None if tr["ok"][i] else ("no face found" if not found[name][i] else "tracking failed")
+        manifest.frames.append(ds.FrameEntry(clip=name, index=i, t=i / usable[0][0].fps, tracked=bool(tr["ok"][i]),
+                                             split="", landmark_rmse_px=None if not tr["ok"][i] else
+                                             round(float(tr["rmse"][i]), 4), reason=reason))
+    ds.split_frames(manifest.frames, [name], options.val_fraction)
+    manifest.save(out)
+    rmse = tr["rmse"][tr["ok"]]
+    report = {
+        "frames_total": int(len(tr["ok"])),
+        "frames_tracked": int(tr["ok"].sum()),
+        "landmark_rmse_px": round(float(np.sqrt(np.mean(rmse**2))), 4) if len(rmse) else None,
+        "regions": [{"name": n, "width": rois[n][2], "height": rois[n][3], "vertex_count": int(len(region_vertices[n]))}
+                    for n in rois],
+        "train_frames": sum(1 for f in manifest.frames if f.split == "train"),
+        "val_frames": sum(1 for f in manifest.frames if f.split == "val"),
+        "cameras": len(rig),
+        "camera_switches": int(switches),
+        "problems": problems,
+        "texture_size": size,
+        "deformation_modes": int(deformation.basis.shape[0]),
         "seconds": round(time.time() - started, 1),
     }
     ds.atomic_write_text(out / "report.json", json.dumps(report, indent=1) + "\n")

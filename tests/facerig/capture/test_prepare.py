@@ -115,3 +115,33 @@ def test_real_clip(tmp_path):
     assert report["crop_drift_texels"]["p95"] < 4.0, report["crop_drift_texels"]
     patches = ds.load_region_frames(out, "mouth")["patches"]
     assert np.ptp(patches.astype(float).mean((1, 2, 3))) > 2  # the mouth opens and closes: crops vary
+
+
+def test_multiview_take_with_a_rig(tmp_path):
+    """Three synchronised cameras: the first is tracked, all three texture the head (graph cut + Poisson)."""
+    from PIL import Image
+    from scipy import ndimage
+
+    from facerig.capture.texture import UVMap
+    from facerig.head import demo_head_path
+    from helpers import make_multiview_take
+
+    paths, rig = make_multiview_take(tmp_path / "take", n_frames=12)
+    out = tmp_path / "mv"
+    res = run_prepare(*map(str, paths), "--rig", str(rig), "--out", str(out), "--texture-size", "256")
+    assert res.returncode == 0, res.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["cameras"] == 3 and report["frames_tracked"] == 12
+    demo = load_head(demo_head_path())
+    truth = np.asarray(Image.fromarray(demo.texture).resize((256, 256), Image.BILINEAR), float) / 255
+    texture = np.asarray(Image.open(out / "head" / "texture.png"), float) / 255
+    interior = ndimage.binary_erosion(UVMap.build(demo.triangles, demo.uvs, 256).covered, iterations=10)
+    mae = np.abs(texture - truth)[interior].mean()
+    # Measured 0.070.  End to end the mesh is the performer fitted from FaceMesh landmarks, not the true one,
+    # and a 110 px face is resampled into a 256 texture; with the true mesh the graph cut alone reaches
+    # 0.0025 (test_multiview.py).  The bound catches a broken wiring (wrong camera, flipped UVs: > 0.15).
+    assert mae < 0.09, mae
+    assert ds.load_region_frames(out, "mouth")["patches"].shape[0] == 12
+
+    res = run_prepare(str(paths[0]), "--rig", str(rig), "--out", str(tmp_path / "bad"))
+    assert res.returncode != 0 and "3 cameras but 1 videos" in res.stderr
