@@ -1,0 +1,496 @@
+"""The ``vae`` region model: the paper's variational autoencoder of a region's texture and vertices (§5.1).
+
+Layout (Paier, Hilsmann & Eisert 2020, Fig. 8)::
+
+    patch (3, H, W) --texture encoder: `blocks` x [conv s2, BN, LReLU, conv, BN, LReLU]--> (C, H/2^b, W/2^b)
+    vertices (V*3)  --geometry encoder: [linear, BN, LReLU] per entry of `geometry_hidden`--> (G,)
+    [flat texture features, geometry features] --FC bottleneck--> mu, logvar (latent_dim each)
+    z = mu + eps * exp(logvar / 2) --FC--> the two feature vectors --mirrored decoders--> patch, vertices
+
+    PatchGAN discriminator (training only): 4 x [conv s2, BN, LReLU], then a 1x1 conv to one channel.
+
+Channels start at ``base_channels`` (32 in the paper) and double per block.  Six full doublings reach
+1024 channels and ~40 M parameters, far above the ~9.6 M the paper reports per VAE, so the widths are
+capped by ``max_channels``; the ``paper`` preset's cap and bottleneck width put the count near 9.6 M at
+the paper's region sizes (eyes 360x100, mouth 470x380): see :func:`parameter_count`.
+
+Patches of any size are padded (edge replicate) to a multiple of ``2**blocks`` inside the network and
+cropped back; losses only see the real texels.  Vertices are normalised by the training frames' mean
+shape and one overall standard deviation.  After training, :meth:`VAERegionModel.fit_whitening` stores an
+affine map of the encoder means over the training frames to unit covariance, so the latents that
+``decode`` and ``encode`` speak are whitened like every built-in model's (SPEC §2) and -4..+4 is the
+paper's preview range.
+
+Importing this module does not import torch (plugin discovery must stay light): the networks are built
+by :func:`nets` on first use.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from facerig.regions import RegionModel
+
+LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
+_EIG_FLOOR = 1e-10  # whitening: covariance eigenvalues below this (relative) are lifted to it
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """Architecture and training settings; a preset by name is :meth:`VAEConfig.preset`."""
+
+    latent_dim: int = 2  # size of the latent code (the paper: 2 per region)
+    blocks: int = 6  # texture encoder/decoder blocks, each halving/doubling the resolution (paper: 6)
+    base_channels: int = 32  # channels of the first texture block, doubled per block (paper: 32)
+    max_channels: int = 256  # cap on the doubling, which sets the parameter count (paper: ~9.6 M in all)
+    geometry_hidden: tuple[int, ...] = (512, 256)  # widths of the geometry encoder layers (decoder mirrors)
+    bottleneck: int = 64  # width of the fully connected layer that merges texture and geometry
+    leak: float = 0.2  # LeakyReLU slope, everywhere (paper: 0.2)
+    disc_channels: int = 64  # channels of the discriminator's first block, doubled per block
+    disc_max_channels: int = 512  # cap on the discriminator's channels
+    texture_loss: str = "l1"  # "l1" or "l2": reconstruction loss on texels in [0, 1]
+    texture_weight: float = 1.0  # weight of the texture reconstruction loss
+    geometry_weight: float = 0.1  # weight of the MSE on normalised vertex coordinates
+    kl_weight: float = 1e-4  # beta: weight of the KL divergence (summed over latent axes, mean over batch)
+    adversarial_weight: float = 0.01  # weight of the generator's adversarial loss; 0 turns the GAN off
+    gan_loss: str = "bce"  # "bce" (the paper: real -> 1, fake -> 0) or "lsgan" (least squares)
+    lr: float = 1e-4  # Adam learning rate, generator and discriminator (paper: 1e-4, default betas)
+    batch_size: int = 4  # frames per step (per process under DDP) (paper: 4)
+    epochs: int = 100  # passes over the training frames (paper: 100)
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first field out of range."""
+        ints = {"latent_dim": 1, "blocks": 1, "base_channels": 1, "max_channels": 1, "bottleneck": 1,
+                "disc_channels": 1, "disc_max_channels": 1, "batch_size": 2, "epochs": 1}
+        for name, low in ints.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+        if self.blocks > 10:
+            raise ValueError(f"blocks: at most 10, got {self.blocks}")
+        if not self.geometry_hidden or any(not isinstance(g, int) or g < 1 for g in self.geometry_hidden):
+            raise ValueError(f"geometry_hidden: expected positive integers, got {self.geometry_hidden!r}")
+        if self.texture_loss not in ("l1", "l2"):
+            raise ValueError(f"texture_loss: expected 'l1' or 'l2', got {self.texture_loss!r}")
+        if self.gan_loss not in ("bce", "lsgan"):
+            raise ValueError(f"gan_loss: expected 'bce' or 'lsgan', got {self.gan_loss!r}")
+        for name in ("leak", "texture_weight", "geometry_weight", "kl_weight", "adversarial_weight"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+        if not (isinstance(self.lr, (int, float)) and 0 < self.lr < 1):
+            raise ValueError(f"lr: expected a number in (0, 1), got {self.lr!r}")
+
+    @classmethod
+    def preset(cls, name: str) -> VAEConfig:
+        try:
+            return PRESETS[name]
+        except KeyError:
+            raise ValueError(f"no vae preset {name!r} (presets: {', '.join(PRESETS)})") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["geometry_hidden"] = list(self.geometry_hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> VAEConfig:
+        """Rebuild from :meth:`to_dict`; unknown keys and bad values raise ValueError naming them."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"config: unknown vae setting {unknown[0]!r}")
+        d = dict(d)
+        if "geometry_hidden" in d:
+            if not isinstance(d["geometry_hidden"], (list, tuple)):
+                raise ValueError(f"geometry_hidden: expected a list of integers, got {d['geometry_hidden']!r}")
+            d["geometry_hidden"] = tuple(d["geometry_hidden"])
+        cfg = cls(**d)
+        cfg.validate()
+        return cfg
+
+
+PRESETS: dict[str, VAEConfig] = {
+    # The paper's network and schedule; widths capped so the VAE has ~9.6 M parameters (§6).
+    "paper": VAEConfig(),
+    # CPU: a few hundred frames of a 512-texture region in about 30 minutes on 2 cores.
+    "cpu": VAEConfig(blocks=5, base_channels=16, max_channels=96, geometry_hidden=(256, 128), bottleneck=64,
+                     disc_channels=16, disc_max_channels=64, epochs=25),
+    # Tests: seconds on a tiny synthetic region.
+    "tiny": VAEConfig(blocks=3, base_channels=8, max_channels=16, geometry_hidden=(32,), bottleneck=16,
+                      disc_channels=8, disc_max_channels=16, epochs=2),
+}
+
+
+def padded_shape(patch_shape: tuple[int, int], blocks: int) -> tuple[int, int]:
+    """The (height, width) the texture path works on: each side rounded up to a multiple of 2**blocks."""
+    m = 2**blocks
+    return (-(-patch_shape[0] // m) * m, -(-patch_shape[1] // m) * m)
+
+
+def texture_channels(cfg: VAEConfig) -> list[int]:
+    """Output channels of the texture encoder blocks: base, doubled per block, capped."""
+    return [min(cfg.base_channels * 2**i, cfg.max_channels) for i in range(cfg.blocks)]
+
+
+def parameter_count(cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: int) -> int:
+    """Trainable parameters of the VAE (without the discriminator), computed without torch."""
+    chans = texture_channels(cfg)
+    conv = lambda cin, cout, k: cin * cout * k * k + cout  # noqa: E731
+    bn = lambda c: 2 * c  # noqa: E731
+    lin = lambda cin, cout: cin * cout + cout  # noqa: E731
+    n = 0
+    cin = 3
+    for c in chans:  # encoder blocks
+        n += conv(cin, c, 3) + bn(c) + conv(c, c, 3) + bn(c)
+        cin = c
+    outs = chans[::-1][1:] + [chans[0]]
+    for cout in outs:  # decoder blocks: transposed conv 4x4 then conv 3x3
+        n += conv(cin, cout, 4) + bn(cout) + conv(cout, cout, 3) + bn(cout)
+        cin = cout
+    n += conv(chans[0], 3, 3)  # to RGB
+    g = 3 * vertex_count
+    for h in cfg.geometry_hidden:
+        n += lin(g, h) + bn(h)
+        g = h
+    hp, wp = padded_shape(patch_shape, cfg.blocks)
+    feat = chans[-1] * (hp >> cfg.blocks) * (wp >> cfg.blocks)
+    merged = feat + cfg.geometry_hidden[-1]
+    n += lin(merged, cfg.bottleneck) + bn(cfg.bottleneck) + 2 * lin(cfg.bottleneck, cfg.latent_dim)
+    n += lin(cfg.latent_dim, cfg.bottleneck) + bn(cfg.bottleneck) + lin(cfg.bottleneck, merged) + bn(merged)
+    g = cfg.geometry_hidden[-1]
+    for h in list(cfg.geometry_hidden[::-1][1:]):
+        n += lin(g, h) + bn(h)
+        g = h
+    n += lin(g, 3 * vertex_count)
+    return n
+
+
+@functools.cache
+def nets():
+    """The torch modules (imported on first use): ``(VAENet, PatchDiscriminator)``."""
+    import torch
+    import torch.nn.functional as F
+    from torch import nn
+
+    class EncoderBlock(nn.Module):
+        """conv 3x3 stride 2, BN, LReLU, conv 3x3, BN, LReLU: (cin, h, w) -> (cout, h/2, w/2)."""
+
+        def __init__(self, cin: int, cout: int, leak: float) -> None:
+            super().__init__()
+            self.body = nn.Sequential(
+                nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.BatchNorm2d(cout), nn.LeakyReLU(leak),
+                nn.Conv2d(cout, cout, 3, padding=1), nn.BatchNorm2d(cout), nn.LeakyReLU(leak),
+            )
+
+        def forward(self, x):
+            return self.body(x)
+
+    class DecoderBlock(nn.Module):
+        """transposed conv 4x4 stride 2, BN, LReLU, conv 3x3, BN, LReLU: (cin, h, w) -> (cout, 2h, 2w)."""
+
+        def __init__(self, cin: int, cout: int, leak: float) -> None:
+            super().__init__()
+            self.body = nn.Sequential(
+                nn.ConvTranspose2d(cin, cout, 4, stride=2, padding=1), nn.BatchNorm2d(cout), nn.LeakyReLU(leak),
+                nn.Conv2d(cout, cout, 3, padding=1), nn.BatchNorm2d(cout), nn.LeakyReLU(leak),
+            )
+
+        def forward(self, x):
+            return self.body(x)
+
+    def dense(cin: int, cout: int, leak: float) -> nn.Sequential:
+        """linear, BN, LReLU."""
+        return nn.Sequential(nn.Linear(cin, cout), nn.BatchNorm1d(cout), nn.LeakyReLU(leak))
+
+    class VAENet(nn.Module):
+        """Texture and geometry paths joined in a fully connected bottleneck (Fig. 8)."""
+
+        def __init__(self, cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: int) -> None:
+            super().__init__()
+            self.patch_shape = tuple(patch_shape)
+            self.padded = padded_shape(self.patch_shape, cfg.blocks)
+            chans = texture_channels(cfg)
+            self.feat_shape = (chans[-1], self.padded[0] >> cfg.blocks, self.padded[1] >> cfg.blocks)
+            feat = math.prod(self.feat_shape)
+            geo = cfg.geometry_hidden[-1]
+            self.split = (feat, geo)
+            leak = cfg.leak
+
+            self.tex_enc = nn.Sequential(*[EncoderBlock(a, b, leak) for a, b in zip([3, *chans[:-1]], chans)])
+            widths = [3 * vertex_count, *cfg.geometry_hidden]
+            self.geo_enc = nn.Sequential(*[dense(a, b, leak) for a, b in zip(widths[:-1], widths[1:])])
+            self.fc_enc = dense(feat + geo, cfg.bottleneck, leak)
+            self.fc_mu = nn.Linear(cfg.bottleneck, cfg.latent_dim)
+            self.fc_logvar = nn.Linear(cfg.bottleneck, cfg.latent_dim)
+
+            self.fc_dec = nn.Sequential(dense(cfg.latent_dim, cfg.bottleneck, leak),
+                                        dense(cfg.bottleneck, feat + geo, leak))
+            outs = [*chans[::-1][1:], chans[0]]
+            self.tex_dec = nn.Sequential(*[DecoderBlock(a, b, leak) for a, b in zip(chans[::-1], outs)])
+            self.to_rgb = nn.Conv2d(chans[0], 3, 3, padding=1)
+            back = widths[::-1]  # geometry_hidden reversed, then 3V
+            self.geo_dec = nn.Sequential(*[dense(a, b, leak) for a, b in zip(back[:-2], back[1:-1])],
+                                         nn.Linear(back[-2], back[-1]))
+
+        def pad(self, x):
+            """(N, 3, H, W) in [0, 1] -> (N, 3, Hp, Wp), edges replicated."""
+            h, w = self.patch_shape
+            ph, pw = self.padded
+            if (ph, pw) == (h, w):
+                return x
+            return F.pad(x, (0, pw - w, 0, ph - h), mode="replicate")
+
+        def encode(self, patches, verts):
+            """patches (N, 3, H, W) in [0, 1], normalised vertices (N, 3V) -> mu, logvar (N, D)."""
+            t = self.tex_enc(self.pad(patches) * 2.0 - 1.0).flatten(1)  # (N, C*h*w)
+            g = self.geo_enc(verts)  # (N, G)
+            h = self.fc_enc(torch.cat([t, g], 1))  # (N, bottleneck)
+            return self.fc_mu(h), self.fc_logvar(h)
+
+        def decode(self, z):
+            """(N, D) latents (unwhitened) -> patches (N, 3, H, W) in [0, 1], normalised vertices (N, 3V)."""
+            t, g = self.fc_dec(z).split(self.split, 1)
+            x = self.tex_dec(t.reshape(-1, *self.feat_shape))  # (N, C0, Hp, Wp)
+            x = torch.sigmoid(self.to_rgb(x))[..., : self.patch_shape[0], : self.patch_shape[1]]
+            return x, self.geo_dec(g)
+
+        def forward(self, patches, verts, sample: bool = True):
+            """-> (patches, vertices, mu, logvar); ``sample`` draws z by reparameterisation, else z = mu."""
+            mu, logvar = self.encode(patches, verts)
+            z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
+            tex, geo = self.decode(z)
+            return tex, geo, mu, logvar
+
+    class PatchDiscriminator(nn.Module):
+        """PatchGAN: 4 x [conv 4x4 stride 2, BN, LReLU], then a 1x1 conv to one logit per patch."""
+
+        def __init__(self, cfg: VAEConfig) -> None:
+            super().__init__()
+            layers: list[nn.Module] = []
+            cin = 3
+            for i in range(4):
+                cout = min(cfg.disc_channels * 2**i, cfg.disc_max_channels)
+                layers += [nn.Conv2d(cin, cout, 4, stride=2, padding=1), nn.BatchNorm2d(cout),
+                           nn.LeakyReLU(cfg.leak)]
+                cin = cout
+            layers.append(nn.Conv2d(cin, 1, 1))
+            self.body = nn.Sequential(*layers)
+
+        def forward(self, x):
+            """(N, 3, H, W) in [0, 1] -> (N, 1, H/16, W/16) logits: high means real."""
+            return self.body(x * 2.0 - 1.0)
+
+    return VAENet, PatchDiscriminator
+
+
+class VAERegionModel(RegionModel):
+    """The paper's VAE: ``decode_batch`` and ``encode`` work in whitened latent units.
+
+    Build an untrained one with :meth:`create` (the trainer in :mod:`facerig.training` does), train
+    ``model.net``, then call :meth:`fit_whitening` with the training frames before saving.
+    """
+
+    plugin_name = "vae"
+
+    def __init__(self, config: VAEConfig, patch_shape: tuple[int, int], vertex_count: int,
+                 vertex_mean: np.ndarray, vertex_std: float, preset: str | None = None) -> None:
+        config.validate()
+        vertex_mean = np.asarray(vertex_mean, dtype=np.float32)
+        if vertex_mean.shape != (vertex_count, 3) or not np.all(np.isfinite(vertex_mean)):
+            raise ValueError(f"vertex_mean: expected finite shape ({vertex_count}, 3), got {vertex_mean.shape}")
+        if not (math.isfinite(vertex_std) and vertex_std > 0):
+            raise ValueError(f"vertex_std: expected a positive finite number, got {vertex_std!r}")
+        VAENet, _ = nets()
+        self.config = config
+        self.preset = preset
+        self.latent_dim = config.latent_dim
+        self.latent_bounds = np.tile(np.float32([-LATENT_BOUND, LATENT_BOUND]), (config.latent_dim, 1))
+        self.patch_shape = (int(patch_shape[0]), int(patch_shape[1]))
+        self.vertex_count = int(vertex_count)
+        self.vertex_mean = vertex_mean
+        self.vertex_std = float(vertex_std)
+        self.net = VAENet(config, self.patch_shape, self.vertex_count)
+        self.net.eval()
+        # Whitening: z_white = whiten @ (mu - latent_mean); identity until fit_whitening.
+        self.latent_mean = np.zeros(config.latent_dim, np.float32)
+        self.whiten = np.eye(config.latent_dim, dtype=np.float32)
+        self._unwhiten = np.eye(config.latent_dim, dtype=np.float32)
+
+    # -- building and training support ---------------------------------------------------------------
+    @classmethod
+    def create(cls, config: VAEConfig, patches: np.ndarray, vertices: np.ndarray,
+               preset: str | None = None) -> VAERegionModel:
+        """An untrained model sized for ``(N, H, W, 3)`` patches and ``(N, V, 3)`` training vertices.
+
+        The vertices' normalisation (mean shape, one overall std) comes from them; torch's global seed
+        decides the initial weights.
+        """
+        vertices = np.asarray(vertices, dtype=np.float64)
+        if patches.ndim != 4 or patches.shape[-1] != 3:
+            raise ValueError(f"patches: expected shape (N, H, W, 3), got {patches.shape}")
+        if vertices.ndim != 3 or vertices.shape[-1] != 3 or len(vertices) != len(patches):
+            raise ValueError(f"vertices: expected shape ({len(patches)}, V, 3), got {vertices.shape}")
+        mean = vertices.mean(0)
+        std = float(np.sqrt(np.mean((vertices - mean) ** 2)))
+        if not std > 1e-8:
+            std = 1.0  # no motion at all: any scale will do
+        return cls(config, patches.shape[1:3], vertices.shape[1], mean, std, preset=preset)
+
+    def make_discriminator(self):
+        """A fresh PatchGAN discriminator for this model's config (used only in training)."""
+        _, PatchDiscriminator = nets()
+        return PatchDiscriminator(self.config)
+
+    def parameter_count(self) -> int:
+        return sum(p.numel() for p in self.net.parameters())
+
+    def normalise_vertices(self, vertices: np.ndarray) -> np.ndarray:
+        """(N, V, 3) mesh units -> (N, 3V) float32 network units."""
+        v = (np.asarray(vertices, dtype=np.float32) - self.vertex_mean) / self.vertex_std
+        return v.reshape(len(v), -1)
+
+    def encoder_means(self, patches: np.ndarray, vertices: np.ndarray, batch: int = 16) -> np.ndarray:
+        """(N, H, W, 3) patches (uint8, or float in [0, 1]) and (N, V, 3) vertices -> (N, D) raw mu."""
+        import torch
+
+        self._check_inputs(patches, vertices)
+        dev = self._device()
+        out = []
+        self.net.eval()
+        with torch.inference_mode():
+            for i in range(0, len(patches), batch):
+                x = _patches_to_tensor(patches[i : i + batch], dev)
+                v = torch.from_numpy(self.normalise_vertices(vertices[i : i + batch])).to(dev)
+                mu, _ = self.net.encode(x, v)
+                out.append(mu.float().cpu().numpy())
+        return np.concatenate(out).astype(np.float64) if out else np.zeros((0, self.latent_dim))
+
+    def fit_whitening(self, patches: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+        """Store the affine map that whitens the encoder means of these (training) frames; returns them whitened.
+
+        The map is symmetric (ZCA), which keeps the axes close to the network's own.  A direction with no
+        spread at all (a collapsed latent axis) is lifted to a tiny variance instead of dividing by zero.
+        """
+        mu = self.encoder_means(patches, vertices)
+        if len(mu) < 2:
+            raise ValueError("patches: need at least 2 frames to whiten the latents")
+        mean = mu.mean(0)
+        cov = np.cov(mu - mean, rowvar=False, bias=True).reshape(self.latent_dim, self.latent_dim)
+        vals, vecs = np.linalg.eigh(cov)
+        vals = np.maximum(vals, _EIG_FLOOR * max(float(vals.max()), 1e-30))
+        self.latent_mean = mean.astype(np.float32)
+        self.whiten = (vecs @ np.diag(vals**-0.5) @ vecs.T).astype(np.float32)
+        self._unwhiten = (vecs @ np.diag(vals**0.5) @ vecs.T).astype(np.float32)
+        return ((mu - mean) @ self.whiten.astype(np.float64).T).astype(np.float32)
+
+    def to(self, device: str) -> VAERegionModel:
+        """Move the network (``"cpu"``, ``"cuda"``, ...) for decoding and encoding; returns self."""
+        self.net.to(device)
+        return self
+
+    def _device(self):
+        return next(self.net.parameters()).device
+
+    def _check_inputs(self, patches: np.ndarray, vertices: np.ndarray) -> None:
+        h, w = self.patch_shape
+        if patches.ndim != 4 or patches.shape[1:] != (h, w, 3):
+            raise ValueError(f"patch: expected shape ({h}, {w}, 3), got {patches.shape[1:]}")
+        if vertices.ndim != 3 or vertices.shape[1:] != (self.vertex_count, 3) or len(vertices) != len(patches):
+            raise ValueError(f"vertices: expected shape ({self.vertex_count}, 3), got {vertices.shape[1:]}")
+
+    # -- the RegionModel interface --------------------------------------------------------------------
+    def decode_batch(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, D) whitened latents -> ((N, H, W, 3) float32 patches in [0, 1], (N, V, 3) float32 vertices)."""
+        import torch
+
+        z = np.asarray(z, dtype=np.float32)
+        if z.ndim != 2 or z.shape[1] != self.latent_dim:
+            raise ValueError(f"z: expected shape (N, {self.latent_dim}), got {z.shape}")
+        raw = self.latent_mean + z @ self._unwhiten.T
+        self.net.eval()
+        with torch.inference_mode():
+            tex, geo = self.net.decode(torch.from_numpy(np.ascontiguousarray(raw)).to(self._device()))
+            patches = tex.permute(0, 2, 3, 1).float().cpu().numpy()
+            geo = geo.float().cpu().numpy()
+        verts = geo.reshape(len(z), self.vertex_count, 3) * np.float32(self.vertex_std) + self.vertex_mean
+        return np.ascontiguousarray(patches, dtype=np.float32), verts.astype(np.float32)
+
+    def encode(self, patch: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+        """(H, W, 3) patch in [0, 1] and (V, 3) vertices -> (D,) whitened posterior mean."""
+        return self.encode_batch(np.asarray(patch)[None], np.asarray(vertices)[None])[0]
+
+    def encode_batch(self, patches: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+        """(N, H, W, 3) patches and (N, V, 3) vertices -> (N, D) whitened posterior means."""
+        mu = self.encoder_means(np.asarray(patches), np.asarray(vertices))
+        return ((mu - self.latent_mean) @ self.whiten.astype(np.float64).T).astype(np.float32)
+
+    def _config(self) -> dict[str, Any]:
+        return {"preset": self.preset, "patch_shape": list(self.patch_shape), "vertex_count": self.vertex_count,
+                "vertex_std": self.vertex_std, "network": self.config.to_dict()}
+
+    def _tensors(self) -> dict[str, np.ndarray]:
+        out = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
+        out["vertex_mean"] = self.vertex_mean
+        out["latent_mean"] = self.latent_mean
+        out["whiten"] = self.whiten
+        out["unwhiten"] = self._unwhiten
+        return out
+
+    @classmethod
+    def _from_saved(cls, config: dict[str, Any], tensors: dict[str, np.ndarray]) -> VAERegionModel:
+        import torch
+
+        try:
+            net_cfg = VAEConfig.from_dict(dict(config["network"]))
+            shape = [int(s) for s in config["patch_shape"]]
+            vertex_count = int(config["vertex_count"])
+            vertex_std = float(config["vertex_std"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"config: missing or malformed vae setting ({exc})") from None
+        if len(shape) != 2 or min(shape) < 1 or vertex_count < 1:
+            raise ValueError(f"patch_shape/vertex_count: bad values {shape}, {vertex_count}")
+        for name in ("vertex_mean", "latent_mean", "whiten", "unwhiten"):
+            if name not in tensors:
+                raise ValueError(f"{name}: missing tensor")
+        model = cls(net_cfg, (shape[0], shape[1]), vertex_count, tensors["vertex_mean"], vertex_std,
+                    preset=config.get("preset"))
+        d = net_cfg.latent_dim
+        for name, want in (("latent_mean", (d,)), ("whiten", (d, d)), ("unwhiten", (d, d))):
+            arr = np.asarray(tensors[name], dtype=np.float32)
+            if arr.shape != want or not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name}: expected finite shape {want}, got {arr.shape}")
+        model.latent_mean = np.asarray(tensors["latent_mean"], np.float32)
+        model.whiten = np.asarray(tensors["whiten"], np.float32)
+        model._unwhiten = np.asarray(tensors["unwhiten"], np.float32)
+        state = model.net.state_dict()
+        for key, ref in state.items():
+            name = f"net.{key}"
+            if name not in tensors:
+                raise ValueError(f"{name}: missing tensor")
+            arr = tensors[name]
+            if tuple(arr.shape) != tuple(ref.shape):
+                raise ValueError(f"{name}: expected shape {tuple(ref.shape)}, got {tuple(arr.shape)}")
+            if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name}: contains NaN or infinity")
+        extra = sorted(k for k in tensors if k.startswith("net.") and k[4:] not in state)
+        if extra:
+            raise ValueError(f"{extra[0]}: unexpected tensor (not part of this network)")
+        model.net.load_state_dict({k: torch.from_numpy(np.array(tensors[f"net.{k}"])) for k in state})
+        model.net.eval()
+        return model
+
+
+def _patches_to_tensor(patches: np.ndarray, device):
+    """(N, H, W, 3) uint8 or float in [0, 1] -> (N, 3, H, W) float32 tensor on ``device``."""
+    import torch
+
+    x = torch.from_numpy(np.ascontiguousarray(patches))
+    x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+    return x.permute(0, 3, 1, 2).contiguous().to(device)
