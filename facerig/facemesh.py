@@ -89,7 +89,7 @@ class FaceMeshVideo:
     def __call__(self, rgb: np.ndarray) -> np.ndarray | None:
         h, w = rgb.shape[:2]
         self._calls += 1
-        if self._calls <= 2:  # the first calls start the inference back end, which logs from C++
+        if self._calls <= 10:  # the first calls start the inference back end, which logs from C++
             with quiet_native_stderr():
                 result = self._fm.process(np.ascontiguousarray(rgb))
         else:
