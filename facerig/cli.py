@@ -113,6 +113,11 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--texture-size", type=_positive_int, default=512, help="texture width = height (default 512)")
     pr.add_argument("--max-frames", type=_positive_int, help="use at most N frames per video (quick runs)")
 
+    from facerig import encode, eval_cli
+
+    eval_cli.add_parser(sub)
+    encode.add_parser(sub)
+
     sub.add_parser("plugins", help="list region models, controllers and sinks, with any load error",
                    description="List every discovered plugin of the facerig.regions, facerig.controllers and "
                                "facerig.sinks entry-point groups, its distribution, and any load error.")
@@ -227,6 +232,21 @@ def cmd_prepare(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"prepare": cmd_prepare, "serve": cmd_serve, "tap": cmd_tap, "send": cmd_send, "plugins": cmd_plugins}
+
+
+def _lazy(module: str) -> object:
+    """A command whose module is imported only when it runs (keeps `facerig --help` and discovery light)."""
+
+    def run(args: argparse.Namespace) -> int:
+        import importlib
+
+        return importlib.import_module(module).run(args)
+
+    return run
+
+
+COMMANDS["eval"] = _lazy("facerig.eval_cli")
+COMMANDS["encode"] = _lazy("facerig.encode")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

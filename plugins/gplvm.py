@@ -33,17 +33,23 @@ unit variance and uncorrelated axes over the training frames (axis 0 the directi
 spread), so -4..+4 means the same as on the other built-in models.  Far from the training latents
 the GP reverts to the mean frame.
 
-Size limits.  Memory is a few N x N float64 matrices plus the (N, r) and (r, D) tables; time per
-L-BFGS iteration is about 3 N^3 flops (N = 2000: seconds per iteration on 2 cores).  ``fit`` therefore
-uses at most ``max_points`` frames (default 2000, evenly spaced over the training frames); beyond a few
-thousand a sparse GP would be needed.
+Size limits.  Memory is a few N x N float64 matrices plus the (N, r) and (r, D) tables (r <= N, D the
+joint dimension: N = 1000 frames of a 470x380 mouth patch store about 2 GB in float32 for the basis, so
+lower ``keep_variance`` for large patches).  Time per L-BFGS iteration is about 3 N^3 flops plus line
+search: on 2 cores N = 184 (a 216-frame clip) fits in about 2 s, N = 1000 takes about 0.5 s per
+iteration (about 4 minutes for the default 500), N = 2000 about 8 times that.  ``fit`` therefore uses at
+most ``max_points`` frames (default 1000, evenly spaced over the training frames); a few thousand work
+given the time, beyond that a sparse GP would be needed.
 
 This module imports numpy only at import time (scipy inside the functions that need it).
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import logging
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -53,9 +59,10 @@ from facerig.regions import RegionModel
 log = logging.getLogger(__name__)
 
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
-MAX_POINTS = 2000  # frames used by fit at most (O(N^3) per iteration)
+MAX_POINTS = 1000  # frames used by fit at most (O(N^3) per iteration)
 MIN_NOISE = 1e-6  # lower bound of the noise variance, relative to the mean per-dimension variance
 _CHUNK = 1 << 14  # columns of the data handled at once while forming the Gram matrix
+SMALL_N = 1000  # up to this many frames, fit runs BLAS single-threaded (see _single_threaded_blas)
 
 
 class GPLVMRegionModel(RegionModel):
@@ -270,8 +277,9 @@ class GPLVMRegionModel(RegionModel):
             ])
             return float(f), grad
 
-        res = optimize.minimize(objective, theta0, jac=True, method="L-BFGS-B", bounds=bounds,
-                                options={"maxiter": int(max_iterations), "maxcor": 20})
+        with _single_threaded_blas() if n <= SMALL_N else contextlib.nullcontext():
+            res = optimize.minimize(objective, theta0, jac=True, method="L-BFGS-B", bounds=bounds,
+                                    options={"maxiter": int(max_iterations), "maxcor": 20})
         log.info("gplvm fit: N=%d D=%d r=%d, %d iterations, -log p = %.6g (%s)", n, d, r, res.nit, res.fun,
                  res.message)
         theta = res.x
@@ -343,8 +351,8 @@ class GPLVMRegionModel(RegionModel):
         n = len(patches)
         dp = (patches - self.mean_patch).reshape(n, -1)
         dv = (vertices - self.mean_vertices).reshape(n, -1)
-        return dp.astype(np.float64) @ self._bp.T.astype(np.float64) + self.geometry_weight**2 * (
-            dv.astype(np.float64) @ self._bv.T.astype(np.float64))
+        # float32 products (the basis is stored in float32; a float64 copy would double its memory).
+        return (dp @ self._bp.T).astype(np.float64) + self.geometry_weight**2 * (dv @ self._bv.T).astype(np.float64)
 
     def encode(self, patch: np.ndarray, vertices: np.ndarray) -> np.ndarray:
         """(H, W, 3) patch and (V, 3) vertices -> (q,) latent that best reconstructs them."""
@@ -353,7 +361,8 @@ class GPLVMRegionModel(RegionModel):
     def encode_batch(self, patches: np.ndarray, vertices: np.ndarray, starts: int = 3) -> np.ndarray:
         """(N, H, W, 3) patches and (N, V, 3) vertices -> (N, q) latents (one optimisation per frame)."""
         coeffs = self.project(patches, vertices)
-        return np.stack([self._encode_coeffs(c, starts) for c in coeffs]).astype(np.float32)
+        with _single_threaded_blas():
+            return np.stack([self._encode_coeffs(c, starts) for c in coeffs]).astype(np.float32)
 
     def _encode_coeffs(self, c: np.ndarray, starts: int) -> np.ndarray:
         from scipy import optimize
@@ -419,3 +428,44 @@ def _sqdist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(M, q), (N, q) -> (M, N) squared Euclidean distances (never negative)."""
     d2 = np.sum(a**2, 1)[:, None] + np.sum(b**2, 1)[None, :] - 2.0 * (a @ b.T)
     return np.maximum(d2, 0.0)
+
+
+_BLAS_THREAD_FUNCTIONS = (  # (getter, setter) names in the OpenBLAS builds numpy and scipy ship
+    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+    ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+    ("openblas_get_num_threads", "openblas_set_num_threads"),
+)
+
+
+@contextlib.contextmanager
+def _single_threaded_blas() -> Iterator[None]:
+    """Run OpenBLAS single-threaded inside the block (best effort; a no-op where it cannot).
+
+    The optimisations here multiply many small matrices.  OpenBLAS's worker threads busy-wait between
+    calls, which on a machine whose cores are shared with other work makes them about ten times slower
+    than one thread.  Linux only: the loaded libraries are found in /proc/self/maps.
+    """
+    restore = []
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and ".so" in line})
+        for path in paths:
+            lib = ctypes.CDLL(path)
+            for get_name, set_name in _BLAS_THREAD_FUNCTIONS:
+                if hasattr(lib, get_name) and hasattr(lib, set_name):
+                    getter, setter = getattr(lib, get_name), getattr(lib, set_name)
+                    getter.restype = ctypes.c_int
+                    setter.argtypes = [ctypes.c_int]
+                    n = int(getter())
+                    if n > 1:
+                        setter(1)
+                        restore.append((setter, n))
+                    break
+    except (OSError, ValueError, AttributeError):
+        pass
+    try:
+        yield
+    finally:
+        for setter, n in restore:
+            setter(n)
