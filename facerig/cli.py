@@ -113,8 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--texture-size", type=_positive_int, default=512, help="texture width = height (default 512)")
     pr.add_argument("--max-frames", type=_positive_int, help="use at most N frames per video (quick runs)")
 
-    from facerig import encode, eval_cli
+    from facerig import encode, eval_cli, train_cli
 
+    train_cli.add_parser(sub)
     eval_cli.add_parser(sub)
     encode.add_parser(sub)
 
@@ -245,11 +246,17 @@ def _lazy(module: str) -> object:
     return run
 
 
+COMMANDS["train"] = _lazy("facerig.train_cli")
 COMMANDS["eval"] = _lazy("facerig.eval_cli")
 COMMANDS["encode"] = _lazy("facerig.encode")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    import os
+
+    # torch's OpenMP threads spin-wait by default; on a 2-core machine shared with llvmpipe and the I/O
+    # threads that turns a 0.1 s step into seconds.  Set before torch is imported anywhere.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,

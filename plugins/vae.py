@@ -51,6 +51,8 @@ class VAEConfig:
     max_channels: int = 256  # cap on the doubling, which sets the parameter count (paper: ~9.6 M in all)
     geometry_hidden: tuple[int, ...] = (512, 256)  # widths of the geometry encoder layers (decoder mirrors)
     bottleneck: int = 64  # width of the fully connected layer that merges texture and geometry
+    work_texels: int = 0  # 0: full resolution; else the texture path runs on the patch scaled to at most
+    #                       this many texels (area down on the way in, bilinear up on the way out): CPU presets
     leak: float = 0.2  # LeakyReLU slope, everywhere (paper: 0.2)
     disc_channels: int = 64  # channels of the discriminator's first block, doubled per block
     disc_max_channels: int = 512  # cap on the discriminator's channels
@@ -66,7 +68,7 @@ class VAEConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the first field out of range."""
-        ints = {"latent_dim": 1, "blocks": 1, "base_channels": 1, "max_channels": 1, "bottleneck": 1,
+        ints = {"work_texels": 0, "latent_dim": 1, "blocks": 1, "base_channels": 1, "max_channels": 1, "bottleneck": 1,
                 "disc_channels": 1, "disc_max_channels": 1, "batch_size": 2, "epochs": 1}
         for name, low in ints.items():
             v = getattr(self, name)
@@ -119,13 +121,23 @@ class VAEConfig:
 PRESETS: dict[str, VAEConfig] = {
     # The paper's network and schedule; widths capped so the VAE has ~9.6 M parameters (§6).
     "paper": VAEConfig(),
-    # CPU: a few hundred frames of a 512-texture region in about 30 minutes on 2 cores.
-    "cpu": VAEConfig(blocks=5, base_channels=16, max_channels=96, geometry_hidden=(256, 128), bottleneck=64,
-                     disc_channels=16, disc_max_channels=64, epochs=25),
+    # CPU: a few hundred frames of a 512-texture region (mouth ~250x200) in about 30 minutes on 2 cores;
+    # larger patches are worked on at 256x256 texels' worth.
+    "cpu": VAEConfig(blocks=5, base_channels=16, max_channels=128, geometry_hidden=(256, 128), bottleneck=64,
+                     work_texels=65536, disc_channels=16, disc_max_channels=64, epochs=40),
     # Tests: seconds on a tiny synthetic region.
     "tiny": VAEConfig(blocks=3, base_channels=8, max_channels=16, geometry_hidden=(32,), bottleneck=16,
-                      disc_channels=8, disc_max_channels=16, epochs=2),
+                      disc_channels=8, disc_max_channels=16, lr=1e-3, epochs=2),
 }
+
+
+def work_shape(patch_shape: tuple[int, int], work_texels: int) -> tuple[int, int]:
+    """The (height, width) the texture path sees: the patch, scaled down to ``work_texels`` if that is set."""
+    h, w = int(patch_shape[0]), int(patch_shape[1])
+    if work_texels <= 0 or h * w <= work_texels:
+        return h, w
+    s = math.sqrt(work_texels / (h * w))
+    return max(1, int(h * s)), max(1, int(w * s))
 
 
 def padded_shape(patch_shape: tuple[int, int], blocks: int) -> tuple[int, int]:
@@ -159,7 +171,7 @@ def parameter_count(cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: 
     for h in cfg.geometry_hidden:
         n += lin(g, h) + bn(h)
         g = h
-    hp, wp = padded_shape(patch_shape, cfg.blocks)
+    hp, wp = padded_shape(work_shape(patch_shape, cfg.work_texels), cfg.blocks)
     feat = chans[-1] * (hp >> cfg.blocks) * (wp >> cfg.blocks)
     merged = feat + cfg.geometry_hidden[-1]
     n += lin(merged, cfg.bottleneck) + bn(cfg.bottleneck) + 2 * lin(cfg.bottleneck, cfg.latent_dim)
@@ -215,7 +227,8 @@ def nets():
         def __init__(self, cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: int) -> None:
             super().__init__()
             self.patch_shape = tuple(patch_shape)
-            self.padded = padded_shape(self.patch_shape, cfg.blocks)
+            self.work_shape = work_shape(self.patch_shape, cfg.work_texels)
+            self.padded = padded_shape(self.work_shape, cfg.blocks)
             chans = texture_channels(cfg)
             self.feat_shape = (chans[-1], self.padded[0] >> cfg.blocks, self.padded[1] >> cfg.blocks)
             feat = math.prod(self.feat_shape)
@@ -223,9 +236,9 @@ def nets():
             self.split = (feat, geo)
             leak = cfg.leak
 
-            self.tex_enc = nn.Sequential(*[EncoderBlock(a, b, leak) for a, b in zip([3, *chans[:-1]], chans)])
+            self.tex_enc = nn.Sequential(*[EncoderBlock(a, b, leak) for a, b in zip([3, *chans[:-1]], chans, strict=True)])
             widths = [3 * vertex_count, *cfg.geometry_hidden]
-            self.geo_enc = nn.Sequential(*[dense(a, b, leak) for a, b in zip(widths[:-1], widths[1:])])
+            self.geo_enc = nn.Sequential(*[dense(a, b, leak) for a, b in zip(widths[:-1], widths[1:], strict=True)])
             self.fc_enc = dense(feat + geo, cfg.bottleneck, leak)
             self.fc_mu = nn.Linear(cfg.bottleneck, cfg.latent_dim)
             self.fc_logvar = nn.Linear(cfg.bottleneck, cfg.latent_dim)
@@ -233,15 +246,17 @@ def nets():
             self.fc_dec = nn.Sequential(dense(cfg.latent_dim, cfg.bottleneck, leak),
                                         dense(cfg.bottleneck, feat + geo, leak))
             outs = [*chans[::-1][1:], chans[0]]
-            self.tex_dec = nn.Sequential(*[DecoderBlock(a, b, leak) for a, b in zip(chans[::-1], outs)])
+            self.tex_dec = nn.Sequential(*[DecoderBlock(a, b, leak) for a, b in zip(chans[::-1], outs, strict=True)])
             self.to_rgb = nn.Conv2d(chans[0], 3, 3, padding=1)
             back = widths[::-1]  # geometry_hidden reversed, then 3V
-            self.geo_dec = nn.Sequential(*[dense(a, b, leak) for a, b in zip(back[:-2], back[1:-1])],
+            self.geo_dec = nn.Sequential(*[dense(a, b, leak) for a, b in zip(back[:-2], back[1:-1], strict=True)],
                                          nn.Linear(back[-2], back[-1]))
 
         def pad(self, x):
-            """(N, 3, H, W) in [0, 1] -> (N, 3, Hp, Wp), edges replicated."""
-            h, w = self.patch_shape
+            """(N, 3, H, W) in [0, 1] -> (N, 3, Hp, Wp): scaled to the working size, edges replicated."""
+            if self.work_shape != self.patch_shape:
+                x = F.interpolate(x, size=self.work_shape, mode="area")
+            h, w = self.work_shape
             ph, pw = self.padded
             if (ph, pw) == (h, w):
                 return x
@@ -258,8 +273,10 @@ def nets():
             """(N, D) latents (unwhitened) -> patches (N, 3, H, W) in [0, 1], normalised vertices (N, 3V)."""
             t, g = self.fc_dec(z).split(self.split, 1)
             x = self.tex_dec(t.reshape(-1, *self.feat_shape))  # (N, C0, Hp, Wp)
-            x = torch.sigmoid(self.to_rgb(x))[..., : self.patch_shape[0], : self.patch_shape[1]]
-            return x, self.geo_dec(g)
+            x = self.to_rgb(x)[..., : self.work_shape[0], : self.work_shape[1]]
+            if self.work_shape != self.patch_shape:
+                x = F.interpolate(x, size=self.patch_shape, mode="bilinear", align_corners=False)
+            return torch.sigmoid(x), self.geo_dec(g)
 
         def forward(self, patches, verts, sample: bool = True):
             """-> (patches, vertices, mu, logvar); ``sample`` draws z by reparameterisation, else z = mu."""
@@ -285,6 +302,9 @@ def nets():
 
         def forward(self, x):
             """(N, 3, H, W) in [0, 1] -> (N, 1, H/16, W/16) logits: high means real."""
+            h, w = x.shape[-2:]
+            if h < 16 or w < 16:  # four halvings need 16 texels a side
+                x = F.pad(x, (0, max(0, 16 - w), 0, max(0, 16 - h)), mode="replicate")
             return self.body(x * 2.0 - 1.0)
 
     return VAENet, PatchDiscriminator
@@ -324,6 +344,17 @@ class VAERegionModel(RegionModel):
         self._unwhiten = np.eye(config.latent_dim, dtype=np.float32)
 
     # -- building and training support ---------------------------------------------------------------
+    presets = tuple(PRESETS)
+
+    @classmethod
+    def preset_config(cls, name: str) -> VAEConfig:
+        """The settings of a preset by name (``paper``, ``cpu``, ``tiny``); ValueError naming the choices."""
+        return VAEConfig.preset(name)
+
+    @classmethod
+    def config_from_dict(cls, d: dict[str, Any]) -> VAEConfig:
+        return VAEConfig.from_dict(d)
+
     @classmethod
     def create(cls, config: VAEConfig, patches: np.ndarray, vertices: np.ndarray,
                preset: str | None = None) -> VAERegionModel:
@@ -436,7 +467,7 @@ class VAERegionModel(RegionModel):
                 "vertex_std": self.vertex_std, "network": self.config.to_dict()}
 
     def _tensors(self) -> dict[str, np.ndarray]:
-        out = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
+        out = {f"net.{k}": v.detach().cpu().numpy().reshape(v.shape or (1,)) for k, v in self.net.state_dict().items()}
         out["vertex_mean"] = self.vertex_mean
         out["latent_mean"] = self.latent_mean
         out["whiten"] = self.whiten
@@ -475,6 +506,8 @@ class VAERegionModel(RegionModel):
             if name not in tensors:
                 raise ValueError(f"{name}: missing tensor")
             arr = tensors[name]
+            if ref.ndim == 0 and arr.shape in ((), (1,)):  # safetensors stores scalars as (1,)
+                arr = tensors[name] = np.asarray(arr).reshape(())
             if tuple(arr.shape) != tuple(ref.shape):
                 raise ValueError(f"{name}: expected shape {tuple(ref.shape)}, got {tuple(arr.shape)}")
             if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):

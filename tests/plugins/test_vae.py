@@ -1,0 +1,186 @@
+"""The ``vae`` region model: presets and parameter counts, shapes, whitening, files (no training here)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file, save_file
+
+from facerig.errors import PluginError
+from facerig.regions import CONFIG_FILE, WEIGHTS_FILE, RegionModel
+from facerig_plugins.vae import PRESETS, VAEConfig, VAERegionModel, padded_shape, parameter_count
+
+H, W, V, N = 13, 21, 7, 24  # odd sizes on purpose: the network pads and crops
+
+
+def synthetic(n: int = N, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(0, 1, n)
+    patches = np.full((n, H, W, 3), 0.6, np.float32)
+    for i in range(n):
+        rows = 2 + int(a[i] * (H - 4))
+        patches[i, 2 : 2 + rows, 4:-4] = 0.1
+    verts = np.random.default_rng(9).normal(size=(V, 3)).astype(np.float32) * 10
+    verts = verts[None] + a[:, None, None] * np.float32([0, 3, 0])
+    return patches, verts.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return synthetic()
+
+
+@pytest.fixture(scope="module")
+def model(data):
+    import torch
+
+    torch.manual_seed(0)
+    patches, verts = data
+    m = VAERegionModel.create(VAEConfig.preset("tiny"), patches, verts, preset="tiny")
+    # A few optimiser steps so the batch-norm statistics and the latents are not trivial.
+    opt = torch.optim.Adam(m.net.parameters(), lr=1e-3)
+    x = torch.from_numpy(patches).permute(0, 3, 1, 2)
+    v = torch.from_numpy(m.normalise_vertices(verts))
+    m.net.train()
+    for _ in range(5):
+        tex, geo, mu, logvar = m.net(x, v)
+        loss = (tex - x).abs().mean() + ((geo - v) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    m.net.eval()
+    m.fit_whitening(patches, verts)
+    return m
+
+
+def test_importing_the_plugin_does_not_import_torch():
+    code = ("import sys, facerig_plugins.vae as v; assert v.VAERegionModel.plugin_name == 'vae'; "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("shape", [(100, 360), (380, 470)])  # the paper's eyes and mouth
+def test_paper_preset_has_about_9_6_million_parameters(shape):
+    cfg = VAEConfig.preset("paper")
+    assert (cfg.blocks, cfg.base_channels, cfg.batch_size, cfg.epochs, cfg.lr) == (6, 32, 4, 100, 1e-4)
+    count = parameter_count(cfg, shape, 141)
+    assert 8.0e6 < count < 11.0e6, count
+    if shape == (100, 360):  # the formula is the network's own count (one size checked: it builds fast)
+        from facerig_plugins.vae import nets
+
+        VAENet, _ = nets()
+        assert sum(p.numel() for p in VAENet(cfg, shape, 141).parameters()) == count
+
+
+def test_presets_by_name_and_unknown_preset():
+    assert set(PRESETS) >= {"paper", "cpu", "tiny"}
+    assert VAERegionModel.preset_config("cpu") is PRESETS["cpu"]
+    for cfg in PRESETS.values():
+        cfg.validate()
+        assert VAEConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="no vae preset 'huge'.*paper"):
+        VAEConfig.preset("huge")
+    with pytest.raises(ValueError, match="unknown vae setting 'depth'"):
+        VAEConfig.from_dict({"depth": 3})
+    with pytest.raises(ValueError, match="texture_loss"):
+        dataclasses.replace(PRESETS["tiny"], texture_loss="l3").validate()
+
+
+def test_shapes_padding_and_bounds(model):
+    assert isinstance(model, RegionModel)
+    assert padded_shape((H, W), 3) == (16, 24)
+    assert model.latent_dim == 2 and model.patch_shape == (H, W) and model.vertex_count == V
+    np.testing.assert_array_equal(model.latent_bounds, [[-4, 4], [-4, 4]])
+    patches, verts = model.decode_batch(np.zeros((3, 2), np.float32))
+    assert patches.shape == (3, H, W, 3) and patches.dtype == np.float32
+    assert verts.shape == (3, V, 3) and verts.dtype == np.float32
+    assert patches.min() >= 0 and patches.max() <= 1
+    p1, v1 = model.decode(np.float32([1.5, -2.0]))
+    assert p1.shape == (H, W, 3) and v1.shape == (V, 3)
+    assert not model.net.training
+    with pytest.raises(ValueError, match=r"z: expected shape \(N, 2\)"):
+        model.decode_batch(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="patch: expected shape"):
+        model.encode(np.zeros((H + 1, W, 3)), np.zeros((V, 3)))
+
+
+def test_work_texels_scales_inside_and_keeps_the_output_size():
+    cfg = dataclasses.replace(VAEConfig.preset("tiny"), work_texels=100)
+    patches, verts = synthetic(4)
+    m = VAERegionModel.create(cfg, patches, verts)
+    assert m.net.work_shape[0] * m.net.work_shape[1] <= 100
+    out, _ = m.decode_batch(np.zeros((2, 2), np.float32))
+    assert out.shape == (2, H, W, 3)
+    assert parameter_count(cfg, (H, W), V) == m.parameter_count()
+
+
+def test_discriminator_is_a_patchgan():
+    import torch
+
+    cfg = VAEConfig.preset("tiny")
+    d = VAERegionModel.create(cfg, *synthetic(4)).make_discriminator()
+    convs = [m for m in d.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [c.stride for c in convs] == [(2, 2)] * 4 + [(1, 1)]
+    assert convs[-1].kernel_size == (1, 1) and convs[-1].out_channels == 1
+    assert d(torch.rand(2, 3, 64, 96)).shape == (2, 1, 4, 6)
+    assert d(torch.rand(2, 3, H, W)).shape[:2] == (2, 1)  # small patches are padded to 16
+
+
+def test_latents_are_whitened_over_the_training_frames(model, data):
+    z = model.encode_batch(*data)
+    np.testing.assert_allclose(z.mean(0), 0, atol=1e-4)
+    np.testing.assert_allclose(np.cov(z, rowvar=False, bias=True), np.eye(2), atol=1e-3)
+    np.testing.assert_allclose(model.encode(data[0][0], data[1][0]), z[0], atol=1e-5)
+    # uint8 patches are read as /255
+    z8 = model.encode_batch((data[0] * 255 + 0.5).astype(np.uint8), data[1])
+    np.testing.assert_allclose(z8, z, atol=0.05)
+
+
+def test_save_load_round_trip(model, data, tmp_path):
+    path = model.save(tmp_path / "vae")
+    cfg = json.loads((path / CONFIG_FILE).read_text())
+    assert cfg["plugin"] == "vae" and cfg["class_name"] == "VAERegionModel"
+    assert cfg["config"]["preset"] == "tiny" and cfg["config"]["network"]["blocks"] == 3
+    loaded = VAERegionModel.load(path)
+    z = np.float32([[0.0, 0.0], [2.0, -1.0], [-4.0, 4.0]])
+    for a, b in zip(model.decode_batch(z), loaded.decode_batch(z), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(model.encode_batch(*data), loaded.encode_batch(*data))
+
+
+def test_wrong_shapes_and_corrupt_files_are_clear_errors(model, tmp_path):
+    path = model.save(tmp_path / "vae")
+    tensors = load_file(str(path / WEIGHTS_FILE))
+    key = "net.to_rgb.weight"
+    bad = dict(tensors)
+    bad[key] = np.zeros((3, 4, 3, 3), np.float32)
+    save_file(bad, str(path / WEIGHTS_FILE))
+    with pytest.raises(PluginError, match=r"net\.to_rgb\.weight: expected shape \(3, 8, 3, 3\)"):
+        VAERegionModel.load(path)
+    bad = {k: v for k, v in tensors.items() if k != "whiten"}
+    save_file(bad, str(path / WEIGHTS_FILE))
+    with pytest.raises(PluginError, match="whiten: missing tensor"):
+        VAERegionModel.load(path)
+    bad = dict(tensors)
+    bad["net.extra.weight"] = np.zeros(3, np.float32)
+    save_file(bad, str(path / WEIGHTS_FILE))
+    with pytest.raises(PluginError, match="net.extra.weight: unexpected tensor"):
+        VAERegionModel.load(path)
+    save_file(tensors, str(path / WEIGHTS_FILE))
+    blob = (path / WEIGHTS_FILE).read_bytes()
+    (path / WEIGHTS_FILE).write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(PluginError, match="corrupt or truncated"):
+        VAERegionModel.load(path)
+    save_file(tensors, str(path / WEIGHTS_FILE))
+    cfg = json.loads((path / CONFIG_FILE).read_text())
+    cfg["config"]["network"]["depth"] = 3
+    (path / CONFIG_FILE).write_text(json.dumps(cfg))
+    with pytest.raises(PluginError, match="unknown vae setting 'depth'"):
+        VAERegionModel.load(path)
