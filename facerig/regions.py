@@ -152,3 +152,18 @@ def read_model_config(path: str | Path) -> dict[str, Any]:
     if not isinstance(config, dict) or not isinstance(config.get("plugin"), str):
         raise PluginError(f"{file}: must be a JSON object with a 'plugin' name")
     return config
+
+
+def check_training_data(patches: np.ndarray, vertices: np.ndarray) -> int:
+    """Validate ``(N, H, W, 3)`` patches and ``(N, V, 3)`` vertices for a ``fit``; returns N.
+
+    Shared by the built-in models so every plugin names the same array in the same words.
+    """
+    if patches.ndim != 4 or patches.shape[-1] != 3:
+        raise ValueError(f"patches: expected shape (N, H, W, 3), got {patches.shape}")
+    if vertices.ndim != 3 or vertices.shape[-1] != 3:
+        raise ValueError(f"vertices: expected shape (N, V, 3), got {vertices.shape}")
+    n = patches.shape[0]
+    if vertices.shape[0] != n:
+        raise ValueError(f"vertices: {vertices.shape[0]} frames, but patches has {n}")
+    return n

@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from facerig.regions import RegionModel
+from facerig.regions import RegionModel, check_training_data
 
 log = logging.getLogger(__name__)
 
@@ -181,13 +181,7 @@ class GPLVMRegionModel(RegionModel):
 
         patches = np.asarray(patches)
         vertices = np.asarray(vertices)
-        if patches.ndim != 4 or patches.shape[-1] != 3:
-            raise ValueError(f"patches: expected shape (N, H, W, 3), got {patches.shape}")
-        if vertices.ndim != 3 or vertices.shape[-1] != 3:
-            raise ValueError(f"vertices: expected shape (N, V, 3), got {vertices.shape}")
-        n = patches.shape[0]
-        if vertices.shape[0] != n:
-            raise ValueError(f"vertices: {vertices.shape[0]} frames, but patches has {n}")
+        n = check_training_data(patches, vertices)
         if max_points < 3:
             raise ValueError(f"max_points: must be at least 3, got {max_points}")
         if n > max_points:

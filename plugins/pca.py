@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from facerig.regions import RegionModel
+from facerig.regions import RegionModel, check_training_data
 
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
 EXTENT_MARGIN = 0.15  # fraction of the training latents' range a decode may go beyond it
@@ -110,13 +110,7 @@ class PCARegionModel(RegionModel):
         """
         patches = np.asarray(patches, dtype=np.float64)
         vertices = np.asarray(vertices, dtype=np.float64)
-        if patches.ndim != 4 or patches.shape[-1] != 3:
-            raise ValueError(f"patches: expected shape (N, H, W, 3), got {patches.shape}")
-        if vertices.ndim != 3 or vertices.shape[-1] != 3:
-            raise ValueError(f"vertices: expected shape (N, V, 3), got {vertices.shape}")
-        n = patches.shape[0]
-        if vertices.shape[0] != n:
-            raise ValueError(f"vertices: {vertices.shape[0]} frames, but patches has {n}")
+        n = check_training_data(patches, vertices)
         if not 1 <= latent_dim < n:
             raise ValueError(f"latent_dim: must be between 1 and N - 1 = {n - 1}, got {latent_dim}")
         if not (np.all(np.isfinite(patches)) and np.all(np.isfinite(vertices))):
