@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from facerig import __version__
+from facerig.argtypes import positive_float, positive_int
 from facerig.errors import FacerigError
 
 log = logging.getLogger("facerig")
@@ -44,26 +45,6 @@ def _size(value: str) -> tuple[int, int]:
     return w, h
 
 
-def _positive_int(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}") from None
-    if n <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
-    return n
-
-
-def _positive_float(value: str) -> float:
-    try:
-        x = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {value!r}") from None
-    if not 0 < x < float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {value!r}")
-    return x
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="facerig", description="Drive a photoreal hybrid face model live (Paier et al. 2020).")
     p.add_argument("--version", action="version", version=f"facerig {__version__}")
@@ -76,8 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "Ctrl-C or SIGTERM shuts down cleanly.")
     s.add_argument("--config", type=Path, help="serve config TOML (see configs/serve.toml)")
     s.add_argument("--head", type=Path, help="head folder (default: the built-in demo head)")
-    s.add_argument("--frames", type=_positive_int, help="render N frames, then shut down (exit 0)")
-    s.add_argument("--fps", type=_positive_float, help="frame rate (default 30)")
+    s.add_argument("--frames", type=positive_int, help="render N frames, then shut down (exit 0)")
+    s.add_argument("--fps", type=positive_float, help="frame rate (default 30)")
     s.add_argument("--size", type=_size, help="output WIDTHxHEIGHT (default 512x512)")
     for key, text in ENDPOINT_FLAGS.items():
         s.add_argument("--" + key.replace("_", "-"), dest=key, metavar="ENDPOINT", help=text + "; 'none' disables")
@@ -88,9 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "as PNG (or each mesh as OBJ).")
     t.add_argument("endpoint", nargs="?", default="tcp://127.0.0.1:5556", help="default tcp://127.0.0.1:5556")
     t.add_argument("--topic", choices=("frame", "mesh"), default="frame")
-    t.add_argument("--frames", type=_positive_int, help="stop after N messages (default: until Ctrl-C)")
+    t.add_argument("--frames", type=positive_int, help="stop after N messages (default: until Ctrl-C)")
     t.add_argument("--out", type=Path, help="folder to save frame_SEQ.png / mesh_SEQ.obj into")
-    t.add_argument("--timeout", type=_positive_float, default=10.0, help="give up when nothing arrives (s)")
+    t.add_argument("--timeout", type=positive_float, default=10.0, help="give up when nothing arrives (s)")
 
     se = sub.add_parser("send", help="send one OSC message; print the reply if one comes",
                         description="Send one OSC message. Arguments are typed by their form: int (-3), float "
@@ -99,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("args", nargs="*", help="arguments")
     se.add_argument("--to", default="127.0.0.1:9000", metavar="HOST:PORT", help="default 127.0.0.1:9000")
     se.add_argument("--tcp", action="store_true", help="send over TCP (SLIP framing) instead of UDP")
-    se.add_argument("--timeout", type=_positive_float, default=0.5, help="how long to wait for a reply (s)")
+    se.add_argument("--timeout", type=positive_float, default=0.5, help="how long to wait for a reply (s)")
 
     pr = sub.add_parser("prepare", help="capture pipeline: videos of one performer -> head and region datasets",
                         description="Track a performer's face in one or more videos (several videos are several "
@@ -110,8 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--out", required=True, metavar="DATASET", help="dataset folder (created or resumed)")
     pr.add_argument("--rig", metavar="FILE", help="camera calibration (TOML) for synchronised multi-view takes")
     pr.add_argument("--regions", metavar="FILE", help="region rectangles (default configs/regions.toml)")
-    pr.add_argument("--texture-size", type=_positive_int, default=512, help="texture width = height (default 512)")
-    pr.add_argument("--max-frames", type=_positive_int, help="use at most N frames per video (quick runs)")
+    pr.add_argument("--texture-size", type=positive_int, default=512, help="texture width = height (default 512)")
+    pr.add_argument("--max-frames", type=positive_int, help="use at most N frames per video (quick runs)")
 
     from facerig import encode, eval_cli, train_cli
 

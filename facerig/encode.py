@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from facerig.argtypes import positive_int
 from facerig.errors import FacerigError
 
 log = logging.getLogger(__name__)
@@ -193,16 +194,6 @@ def _write_track(path: Path, rows: list[dict[str, Any]], regions: list[str], fmt
 
 
 # -- the CLI ---------------------------------------------------------------------------------------------
-def _positive_int(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}") from None
-    if n <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
-    return n
-
-
 def _fov(value: str) -> float:
     try:
         x = float(value)
@@ -226,7 +217,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, metavar="FILE", help="track file (.jsonl or .csv)")
     p.add_argument("--fov", type=_fov, default=DEFAULT_FOV_Y_DEG, metavar="DEG",
                    help=f"assumed vertical field of view of the camera (default {DEFAULT_FOV_Y_DEG:g}, as prepare)")
-    p.add_argument("--max-frames", type=_positive_int, help="encode at most N frames")
+    p.add_argument("--max-frames", type=positive_int, help="encode at most N frames")
     return p
 
 

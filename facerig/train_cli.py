@@ -8,6 +8,7 @@ import argparse
 import json
 from pathlib import Path
 
+from facerig.argtypes import positive_int
 from facerig.errors import FacerigError
 
 HELP = "train one region model on a prepared dataset into a head folder"
@@ -21,16 +22,6 @@ DESCRIPTION = (
     "cores), 'paper' on CUDA (the paper's settings: ~9.6 M parameters, batch 4, 100 epochs). "
     "For several GPUs or nodes, launch it with torchrun: torchrun --nproc_per_node N -m facerig train ..."
 )
-
-
-def _positive_int(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}") from None
-    if n <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
-    return n
 
 
 def _seed(value: str) -> int:
@@ -52,7 +43,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, metavar="HEAD", help="head folder to write into")
     p.add_argument("--preset", metavar="NAME",
                    help="training preset of the plugin (vae: paper, cpu, tiny); default cpu on CPU, paper on CUDA")
-    p.add_argument("--epochs", type=_positive_int, metavar="N", help="override the preset's number of epochs")
+    p.add_argument("--epochs", type=positive_int, metavar="N", help="override the preset's number of epochs")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where to train (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue from HEAD/.train/NAME/checkpoint.safetensors")
     p.add_argument("--seed", type=_seed, metavar="N", help="random seed (default 0, or the checkpoint's)")
