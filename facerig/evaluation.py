@@ -201,6 +201,7 @@ def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow
     for spec in head.regions:
         model = models[spec.name]
         per_split = {}
+        split_patches: dict[str, np.ndarray] = {}
         for split in SPLITS:
             if split in splits_present:
                 try:
@@ -210,14 +211,37 @@ def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow
                     patches, verts = np.zeros((0, 1, 1, 3), np.uint8), np.zeros((0, 1, 3), np.float32)
             else:
                 patches, verts = np.zeros((0, 1, 1, 3), np.uint8), np.zeros((0, 1, 3), np.float32)
+            split_patches[split] = patches
             per_split[split] = split_metrics(model, patches, verts, head.spec.metres_per_unit)
             log.info("eval %s (%s) %s: %d frames", spec.name, spec.plugin, split, per_split[split]["frames"])
         entry: dict[str, Any] = {"model": spec.plugin}
         for m in METRICS:
             entry[m] = {s: per_split[s][m] for s in SPLITS}
         entry["frames"] = {s: per_split[s]["frames"] for s in SPLITS}
+        entry["mean_patch_mae"] = mean_patch_mae(split_patches)
         results[spec.name] = entry
     return results
+
+
+def mean_patch_mae(patches: dict[str, np.ndarray]) -> dict[str, float | None]:
+    """Texture MAE of always answering the mean training patch: the floor a model has to beat.
+
+    A model whose ``texture_mae`` is near this has not learnt the region's variation, however close its
+    number looks to the paper's.
+    """
+    train = patches.get("train")
+    if train is None or not len(train):
+        return {s: None for s in SPLITS}
+    mean = train.astype(np.float64).mean(0) / 255.0
+    out: dict[str, float | None] = {}
+    for split in SPLITS:
+        p = patches.get(split)
+        if p is None or not len(p) or p.shape[1:] != train.shape[1:]:
+            out[split] = None
+            continue
+        total = sum(float(np.abs(p[i : i + 64].astype(np.float64) / 255.0 - mean).sum()) for i in range(0, len(p), 64))
+        out[split] = total / p.size
+    return out
 
 
 # -- the table -------------------------------------------------------------------------------------------
@@ -231,7 +255,7 @@ def format_table(results: dict[str, dict[str, Any]] | Sequence[tuple[str, dict[s
     if isinstance(results, dict):
         results = [("", results)]
     header = ["region", "model", "split", "geometry MAD (m)", "texture MAE", "PSNR (dB)", "SSIM",
-              "paper VAE geometry (m)", "paper VAE texture"]
+              "mean-patch MAE", "paper VAE geometry (m)", "paper VAE texture"]
     rows = []
     for label, res in results:
         for region, entry in res.items():
@@ -242,7 +266,9 @@ def format_table(results: dict[str, dict[str, Any]] | Sequence[tuple[str, dict[s
                 ref_t = paper.get("texture_mae", (None, None))[i]
                 rows.append([region, model, split, _fmt(entry["geometry_mad"][split], ".6f"),
                              _fmt(entry["texture_mae"][split], ".4f"), _fmt(entry["psnr"][split], ".2f"),
-                             _fmt(entry["ssim"][split], ".4f"), _fmt(ref_g, ".6f"), _fmt(ref_t, ".4f")])
+                             _fmt(entry["ssim"][split], ".4f"),
+                             _fmt(entry.get("mean_patch_mae", {}).get(split), ".4f"),
+                             _fmt(ref_g, ".6f"), _fmt(ref_t, ".4f")])
     widths = [max(len(header[c]), *(len(r[c]) for r in rows)) if rows else len(header[c]) for c in range(len(header))]
 
     def line(cells: list[str]) -> str:

@@ -313,3 +313,14 @@ def test_eval_cli_writes_json_and_prints_the_table(three_heads, tmp_path, capsys
     args = parser.parse_args(["eval", str(tmp_path / "missing"), str(data), "--json", str(out)])
     with pytest.raises(FacerigError, match="no such head"):
         eval_cli.run(args, registry=REGISTRY)
+
+
+def test_mean_patch_baseline_is_the_floor_a_model_must_beat():
+    from facerig.evaluation import mean_patch_mae
+
+    train = np.stack([np.full((2, 3, 3), 0, np.uint8), np.full((2, 3, 3), 255, np.uint8)])
+    val = np.full((1, 2, 3, 3), 255, np.uint8)
+    out = mean_patch_mae({"train": train, "val": val})
+    assert out["train"] == pytest.approx(127.5 / 255)
+    assert out["val"] == pytest.approx(127.5 / 255)
+    assert mean_patch_mae({"train": train[:0], "val": val}) == {"train": None, "val": None}
