@@ -665,10 +665,7 @@ def save_label_figure(
     handles = [Patch(color=_LABEL_COLOURS[k % len(_LABEL_COLOURS)] / 255, label=names[k]) for k in range(n_cam)]
     fig.legend(handles=handles, loc="lower center", ncol=max(n_cam, 1), fontsize=8, frameon=False)
     fig.suptitle(title, fontsize=10)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    return path
+    return _write_figure(fig, path)
 
 
 def save_texture_figure(
@@ -698,10 +695,7 @@ def save_texture_figure(
         ax.imshow(np.clip(err.mean(-1) * error_gain, 0, 1), cmap="magma", vmin=0, vmax=1)
         ax.set_title(f"|error| x{error_gain:g}, MAE {mae:.4f}", fontsize=8)
         ax.axis("off")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    return path
+    return _write_figure(fig, path)
 
 
 def save_switches_figure(
@@ -721,10 +715,7 @@ def save_switches_figure(
         ax2.set_ylim(0.0, max(max(errors) * 1.5, 1e-3))
     ax.set_title("temporal term: switches vs eta", fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    return path
+    return _write_figure(fig, path)
 
 
 def save_figures(
@@ -749,3 +740,11 @@ def save_figures(
     if etas is not None and switches is not None:
         paths.append(save_switches_figure(out / "switches_vs_eta.png", etas, switches, errors))
     return paths
+
+
+def _write_figure(fig, path: str | Path) -> Path:
+    """Save a figure, creating its folder; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    return path
