@@ -14,8 +14,6 @@ import pytest
 
 from helpers import free_port
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-
 
 def make_synthetic_head(root: Path, tex: int = 128, grid: int = 24) -> Path:
     """Write a synthetic head folder; returns it.  Regions: eyes (upper band), mouth (lower box)."""
