@@ -94,11 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--texture-size", type=positive_int, default=512, help="texture width = height (default 512)")
     pr.add_argument("--max-frames", type=positive_int, help="use at most N frames per video (quick runs)")
 
-    from facerig import encode, eval_cli, train_cli
+    from facerig import bench_cli, encode, eval_cli, train_cli
 
     train_cli.add_parser(sub)
     eval_cli.add_parser(sub)
     encode.add_parser(sub)
+    bench_cli.add_parser(sub)
 
     sub.add_parser("plugins", help="list region models, controllers and sinks, with any load error",
                    description="List every discovered plugin of the facerig.regions, facerig.controllers and "
@@ -230,6 +231,7 @@ def _lazy(module: str) -> object:
 COMMANDS["train"] = _lazy("facerig.train_cli")
 COMMANDS["eval"] = _lazy("facerig.eval_cli")
 COMMANDS["encode"] = _lazy("facerig.encode")
+COMMANDS["bench"] = _lazy("facerig.bench_cli")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -159,17 +159,20 @@ class Renderer:
     def set_texture_region(self, texture: np.ndarray, roi: tuple[int, int, int, int]) -> None:
         """Upload only ``roi`` (x, y, w, h) of the full texture: the regions change, the rest does not."""
         x, y, w, h = roi
-        data = np.ascontiguousarray(texture[y : y + h, x : x + w, :3], dtype=np.uint8)
+        self.set_texture_patch(texture[y : y + h, x : x + w], x, y)
+
+    def set_texture_patch(self, texels: np.ndarray, x: int, y: int) -> None:
+        """Upload an (h, w, 3) uint8 patch with its top-left corner at texel (x, y); mipmaps wait for
+        :meth:`finish_texture`, so several patches share one rebuild."""
+        h, w = texels.shape[:2]
+        data = np.ascontiguousarray(texels[..., :3], dtype=np.uint8)
         self.texture.write(data, viewport=(x, y, w, h))
 
     def finish_texture(self) -> None:
         self.texture.build_mipmaps()
 
-    def render(self, vertices: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """Draw ``vertices`` (V, 3) with the current texture -> (H, W, 3) uint8, top row first.
-
-        The returned array is reused by the next call unless ``out`` is given.
-        """
+    def draw(self, vertices: np.ndarray) -> None:
+        """Draw ``vertices`` (V, 3) with the current texture into the framebuffer (no readback yet)."""
         if self.texture is None:
             raise RuntimeError("set_texture() must be called before render()")
         v = np.asarray(vertices, dtype=np.float32)
@@ -181,11 +184,25 @@ class Renderer:
         self.texture.use(0)
         self.program["albedo"].value = 0
         self.vao.render()
+        # Wait for the rasteriser here, so a timing of draw() is the rendering and one of read() the
+        # resolve and copy (the readback would wait for it anyway: no throughput is lost).
+        self.ctx.finish()
+
+    def read(self, out: np.ndarray | None = None) -> np.ndarray:
+        """Resolve (MSAA) and read the last drawn frame -> (H, W, 3) uint8, top row first.
+
+        The returned array is reused by the next call unless ``out`` is given.
+        """
         if self.samples:
             self.ctx.copy_framebuffer(self.resolve, self.fbo)
         target = self._pixels if out is None else out
         self.resolve.read_into(target, components=3, alignment=1)
         return target
+
+    def render(self, vertices: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`draw` then :meth:`read`: ``vertices`` (V, 3) -> (H, W, 3) uint8, top row first."""
+        self.draw(vertices)
+        return self.read(out)
 
     def release(self) -> None:
         self._previous_fbo.use()

@@ -1,13 +1,19 @@
-"""The runtime behind ``facerig serve``: one fixed-rate loop that owns the clock.
+"""The runtime behind ``facerig serve``: a fixed-rate frame loop that owns the clock.
 
-Per frame: snapshot the control state, re-decode only the regions whose latent moved, composite,
-render, and hand the frame to every sink's bounded queue.  Controllers and sinks run in their own
-threads; nothing here waits on them.  One status line a second goes to the log.
+Per frame: snapshot the control state, get the moved regions' blended patches and vertices (from a
+pre-decoded latent grid, or by decoding), blend the geometry (facerig.pipeline: the *prepare* stage),
+then upload, render, read back and hand the frame to every sink's bounded queue (the *finish* stage, in
+the thread that owns the GL context).  With ``pipeline_depth = 2`` a worker thread prepares frame n+1
+while frame n renders.  Controllers and sinks run in their own threads; nothing here waits on them.
+One status line a second goes to the log.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -17,17 +23,20 @@ from typing import Any
 
 import numpy as np
 
-from facerig.compositor import Compositor, RegionLayout
+from facerig.compositor import BlendOptions, Compositor, RegionLayout
 from facerig.config import from_table, read_toml
 from facerig.control import ControlState, SmoothingConfig
 from facerig.controller import Controller, ControllerContext
 from facerig.errors import FacerigError
 from facerig.head import Head
+from facerig.pipeline import STAGES, DecodeOptions, ExactSource, GridSource, Prepared, Preparer, grid_for
 from facerig.plugins import CONTROLLERS, REGIONS, SINKS, Registry
 from facerig.regions import RegionModel, read_model_config
 from facerig.sinks.base import Frame, Sink, Topology
 
 log = logging.getLogger(__name__)
+
+STATUS_REFRESH_S = 0.1  # the status (OSC /facerig/status, the status line) is at most this old
 
 #: Endpoint flags of ``facerig serve`` -> (plugin group, plugin name).  Transports that are not built
 #: yet have no plugin; a value other than "none" for them is refused with one line.
@@ -86,8 +95,11 @@ class SinkOptions:
 class RenderOptions:
     samples: int = 4  # MSAA samples (0 or 1 turns it off)
     background: tuple[float, float, float] = (0.08, 0.08, 0.09)
-    texture_feather_px: float = 6.0
-    geometry_feather: float = 0.2  # fraction of the ROI's shorter side over which vertices fade in
+    gl_threads: int = 0  # llvmpipe's rasteriser threads (LP_NUM_THREADS); 0 = Mesa's default (all cores)
+
+    def validate(self) -> None:
+        if self.gl_threads < 0:
+            raise ValueError("gl_threads: must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -104,6 +116,9 @@ class ServeConfig:
     osc: OSCOptions = field(default_factory=OSCOptions)
     sinks: SinkOptions = field(default_factory=SinkOptions)
     render: RenderOptions = field(default_factory=RenderOptions)
+    blend: BlendOptions = field(default_factory=BlendOptions)
+    decode: DecodeOptions = field(default_factory=DecodeOptions)
+    pipeline_depth: int = 2  # 1: each frame start to finish; 2: prepare frame n+1 while frame n renders
     controllers: tuple[PluginInstance, ...] = ()
     outputs: tuple[PluginInstance, ...] = ()
 
@@ -115,6 +130,8 @@ class ServeConfig:
                 raise ValueError(f"{name}: must be between 16 and 8192")
         if self.status_interval_s <= 0:
             raise ValueError("status_interval_s: must be positive")
+        if self.pipeline_depth not in (1, 2):
+            raise ValueError("pipeline_depth: must be 1 or 2")
 
 
 def load_serve_config(path: str | Path) -> ServeConfig:
@@ -149,6 +166,7 @@ class _Stats:
         self.frame_ms: deque[float] = deque(maxlen=300)
         self.latency_ms: deque[float] = deque(maxlen=300)
         self.frame_times: deque[float] = deque(maxlen=300)
+        self.stages: dict[str, deque[float]] = {k: deque(maxlen=300) for k in STAGES}
         self.decodes = 0
         self.late = 0
 
@@ -170,38 +188,44 @@ class Server:
         bounds = {name: m.latent_bounds for name, m in self.models.items()}
         self.control = ControlState(bounds, config.smoothing)
         self.compositor = Compositor(
-            head.texture, head.vertices, head.uvs,
+            head.texture, head.vertices, head.triangles, head.uvs, head.basis,
             [RegionLayout(r.name, r.roi, head.region_vertices[r.name]) for r in head.regions],
-            texture_feather_px=config.render.texture_feather_px,
-            geometry_feather=config.render.geometry_feather,
+            config.blend,
         )
+        self.preparer = Preparer(self.compositor, {n: ExactSource(m, self.compositor, n) for n, m in self.models.items()})
         self.controllers: list[Controller] = []
         self.sinks: list[Sink] = []
         self.renderer = None
         self.stats = _Stats()
         self.seq = 0
         self.stop_event = threading.Event()
-        self._decoded: dict[str, np.ndarray] = {}
-        self._last_control_seq = -1
+        self.grid_info: dict[str, dict[str, Any]] = {}
+        self._grid_thread: threading.Thread | None = None
         self._last_applied = 0
+        self._next_update = 0.0
+        self._next_log: float | None = None
         self._status_lock = threading.Lock()
         self._status: dict[str, Any] = {}
 
     # -- set-up -----------------------------------------------------------------------------------
-    def start(self) -> None:
-        """Open the GL context, the sinks and the controllers; a failure closes what was opened."""
+    def start(self, wait_for_grids: bool = False) -> None:
+        """Open the GL context, the sinks and the controllers; a failure closes what was opened.
+
+        Latent grids are built (or read from the disk cache) in a background thread; until a region's
+        grid is ready it is decoded exactly.  ``wait_for_grids`` blocks until they are (the benchmark).
+        """
         from facerig.render import Renderer
 
         cfg = self.config
         try:
+            self._configure_threads()
             self.renderer = Renderer(
                 self.head.triangles, self.head.uvs, self.head.spec.camera, (cfg.width, cfg.height),
                 samples=cfg.render.samples, background=cfg.render.background,
             )
             self.renderer.set_texture(self.compositor.texture)
-            for z in self.control.snapshot().latents.items():
-                self._decode(*z)
-            self._upload_regions(list(self.models))
+            self._finish(self.preparer.prepare(self.control.snapshot()), publish=False)
+            self._start_grids(wait_for_grids)
             topology = Topology(self.head.triangles, self.head.uvs)
             sink_opts = {"sndhwm": cfg.sinks.sndhwm, "topology_every_s": cfg.sinks.topology_every_s}
             context = ControllerContext(self.control, self.status)
@@ -224,6 +248,48 @@ class Server:
             self.close()
             raise
 
+    def _configure_threads(self) -> None:
+        """llvmpipe and torch share the cores: set both on purpose (MEASURED: they fight otherwise)."""
+        cfg = self.config
+        if cfg.render.gl_threads > 0:
+            os.environ["LP_NUM_THREADS"] = str(cfg.render.gl_threads)  # read when the GL context is made
+        if "torch" in sys.modules:  # a torch model is loaded; numpy-only heads never import torch
+            import torch
+
+            torch.set_num_threads(cfg.decode.torch_threads)
+        for model in self.models.values():
+            if cfg.decode.device != "cpu" and hasattr(model, "to"):
+                model.to(cfg.decode.device)
+
+    def _start_grids(self, wait: bool) -> None:
+        """Swap each 2-D region's exact decoder for a latent grid once the grid is ready."""
+        opts = self.config.decode
+        todo = [n for n, m in self.models.items() if opts.cache == "grid" and m.latent_dim == 2]
+        if not todo:
+            return
+
+        def build() -> None:
+            for name in todo:
+                if self.stop_event.is_set():
+                    return
+                try:
+                    grid, secs, cached = grid_for(self.models[name], self.head.region_path(name), self.compositor,
+                                                  name, opts)
+                except Exception as exc:  # a grid is an optimisation: keep decoding exactly
+                    log.warning("region %s: no latent grid (%s); decoding every change instead", name, exc)
+                    continue
+                with self.preparer.lock:
+                    self.preparer.sources[name] = GridSource(grid)
+                self.grid_info[name] = {"cells": grid.shape[0], "seconds": round(secs, 2), "from_cache": cached}
+                log.info("region %s: latent grid %dx%d %s in %.1f s", name, *grid.shape,
+                         "read from the cache" if cached else "built", secs)
+
+        if wait:
+            build()
+        else:
+            self._grid_thread = threading.Thread(target=build, name="facerig-grids", daemon=True)
+            self._grid_thread.start()
+
     def _start_sink(self, sink: Sink) -> None:
         sink.start()
         self.sinks.append(sink)
@@ -235,79 +301,162 @@ class Server:
         log.info("controller %s on %s", controller.name, getattr(controller, "address", controller.endpoint))
 
     def close(self) -> None:
+        self.stop_event.set()
         for c in self.controllers:
             c.stop()
         for s in self.sinks:
             s.stop()
         self.controllers.clear()
         self.sinks.clear()
+        if self._grid_thread is not None:
+            self._grid_thread.join(timeout=30)
+            self._grid_thread = None
         if self.renderer is not None:
             self.renderer.release()
             self.renderer = None
 
     # -- per frame ----------------------------------------------------------------------------------
-    def _decode(self, name: str, latent: tuple[float, ...]) -> bool:
-        """Decode and composite one region if its latent moved since the last decode."""
-        z = np.asarray(latent, dtype=np.float32)
-        last = self._decoded.get(name)
-        if last is not None and np.array_equal(last, z):
-            return False
-        patch, verts = self.models[name].decode(z)
-        self.compositor.set_region(name, patch, verts)
-        self._decoded[name] = z
-        self.stats.decodes += 1
-        return True
-
-    def _upload_regions(self, names: list[str]) -> None:
-        for name in names:
-            self.renderer.set_texture_region(self.compositor.texture, self.compositor.regions[name].roi)
-        if names:
-            self.renderer.finish_texture()
-
-    def render_once(self) -> Frame:
-        """One frame: control snapshot -> decode what moved -> composite -> render -> sinks."""
+    def _finish(self, prepared: Prepared, publish: bool = True) -> Frame:
+        """The GL stage: upload the changed ROIs, render, read back, hand the frame to the sinks."""
+        r = self.renderer
         t0 = time.perf_counter()
-        snap = self.control.snapshot()
-        changed = [name for name, z in snap.latents.items() if self._decode(name, z)]
-        self._upload_regions(changed)
+        for roi, texels in prepared.texels.values():
+            r.set_texture_patch(texels, roi[0], roi[1])
+        if prepared.texels:
+            r.finish_texture()
+        r.draw(prepared.vertices)
+        t1 = time.perf_counter()
         # A fresh array per frame: sinks read it from their own threads while the next frame renders.
         pixels = np.empty((self.config.height, self.config.width, 3), np.uint8)
-        self.renderer.render(self.compositor.vertices, out=pixels)
+        r.read(out=pixels)
+        t2 = time.perf_counter()
+        snap = prepared.snapshot
         now = time.time()
         frame = Frame(
-            seq=self.seq, t=now, pixels=pixels, vertices=self.compositor.vertices.copy(),
+            seq=self.seq, t=now, pixels=pixels, vertices=prepared.vertices,
             latents=snap.latents, control_seq=snap.control_seq, control_t=snap.control_t,
         )
+        self.stats.decodes = self.preparer.decodes
+        if not publish:
+            return frame
         self.seq += 1
         for sink in self.sinks:
             sink.put(frame)
-        self.stats.frame_ms.append((time.perf_counter() - t0) * 1e3)
-        self.stats.frame_times.append(time.monotonic())
+        t3 = time.perf_counter()
+        s = self.stats
+        for k, v in prepared.stages.items():
+            s.stages[k].append(v)
+        s.stages["render_ms"].append((t1 - t0) * 1e3)
+        s.stages["readback_ms"].append((t2 - t1) * 1e3)
+        s.stages["publish_ms"].append((t3 - t2) * 1e3)
+        s.frame_ms.append((t3 - prepared.started) * 1e3)
+        s.frame_times.append(time.monotonic())
         if snap.applied != self._last_applied:
             self._last_applied = snap.applied
-            self.stats.latency_ms.append(max(0.0, now - snap.control_t) * 1e3)
+            s.latency_ms.append(max(0.0, now - snap.control_t) * 1e3)
         return frame
+
+    def render_once(self) -> Frame:
+        """One frame, start to finish: control snapshot -> prepare -> render -> sinks."""
+        return self._finish(self.preparer.prepare(self.control.snapshot()))
 
     def run(self, frames: int | None = None) -> int:
         """Render at ``config.fps`` until ``stop_event`` is set or ``frames`` frames were rendered."""
+        try:
+            if self.config.pipeline_depth == 2:
+                return self._run_pipelined(frames)
+            rendered = 0
+            for _ in self._ticks(frames):
+                self.render_once()
+                rendered += 1
+                self._after_frame()
+            return rendered
+        finally:
+            self._update_status()
+
+    def _ticks(self, frames: int | None):
+        """Yield once per frame slot at ``config.fps``; an overrun skips the missed slots (counted late)."""
         period = 1.0 / self.config.fps
         next_t = time.monotonic()
-        next_status = next_t + self.config.status_interval_s
-        rendered = 0
-        while not self.stop_event.is_set() and (frames is None or rendered < frames):
-            self.render_once()
-            rendered += 1
-            self._update_status()
+        n = 0
+        while not self.stop_event.is_set() and (frames is None or n < frames):
+            yield n
+            n += 1
             now = time.monotonic()
-            if now >= next_status:
-                log.info("%s", self.status_line())
-                next_status = now + self.config.status_interval_s
             next_t += period
             if next_t < now:  # overran: skip the missed slots instead of bursting to catch up
                 self.stats.late += int((now - next_t) / period) + 1
                 next_t = now
             self.stop_event.wait(max(0.0, next_t - time.monotonic()))
+
+    def _run_pipelined(self, frames: int | None) -> int:
+        """A worker prepares frames on the clock; this thread (which owns GL) finishes them in order.
+
+        The hand-over queue holds one frame, so at most two are in flight; the worker blocks on a full
+        queue (it is compute, not I/O) and the clock then counts the skipped slots as late.
+        """
+        handoff: queue.Queue[Prepared | None] = queue.Queue(maxsize=1)
+        failure: list[BaseException] = []
+
+        def work() -> None:
+            try:
+                for _ in self._ticks(frames):
+                    prepared = self.preparer.prepare(self.control.snapshot())
+                    while not self.stop_event.is_set():
+                        try:
+                            handoff.put(prepared, timeout=0.1)
+                            break
+                        except queue.Full:
+                            continue
+            except BaseException as exc:  # surfaced in the GL thread below
+                failure.append(exc)
+            finally:
+                while True:
+                    try:
+                        handoff.put(None, timeout=0.1)
+                        break
+                    except queue.Full:
+                        if self.stop_event.is_set():
+                            try:
+                                handoff.get_nowait()
+                            except queue.Empty:
+                                pass
+
+        worker = threading.Thread(target=work, name="facerig-prepare", daemon=True)
+        worker.start()
+        rendered = 0
+        try:
+            while True:
+                try:
+                    prepared = handoff.get(timeout=0.1)
+                except queue.Empty:
+                    if not worker.is_alive() and handoff.empty():
+                        break
+                    continue
+                if prepared is None:
+                    break
+                self._finish(prepared)
+                rendered += 1
+                self._after_frame()
+        finally:
+            if worker.is_alive():
+                self.stop_event.set()
+            worker.join(timeout=5)
+        if failure:
+            raise failure[0]
         return rendered
+
+    def _after_frame(self) -> None:
+        """Refresh the status at most 10 times a second (percentiles are not free), log it once per interval."""
+        now = time.monotonic()
+        if now >= self._next_update:
+            self._next_update = now + STATUS_REFRESH_S
+            self._update_status()
+        if self._next_log is None:
+            self._next_log = now + self.config.status_interval_s
+        elif now >= self._next_log:
+            self._next_log = now + self.config.status_interval_s
+            log.info("%s", self.status_line())
 
     # -- status -------------------------------------------------------------------------------------
     def _update_status(self) -> None:
@@ -324,7 +473,10 @@ class Server:
             "late_frames": s.late,
             "decodes": s.decodes,
             "smoothing": self.control.time_constant,
-            "latents": {k: list(v) for k, v in self._decoded.items()},
+            "latents": {k: [float(x) for x in v] for k, v in self.preparer.decoded.items()},
+            "stages_ms_p50": {k: round(float(np.percentile(v, 50)), 2) for k, v in s.stages.items() if v},
+            "decode": {n: src.kind for n, src in self.preparer.sources.items()},
+            "pipeline_depth": self.config.pipeline_depth,
             "sinks": {x.name: x.stats() for x in self.sinks},
             "sources": {c.name: c.stats() for c in self.controllers},
         }

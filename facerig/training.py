@@ -478,6 +478,8 @@ def _train_vae(ctx: _Run) -> dict[str, Any]:
             sampler.set_epoch(epoch)
             order = list(sampler)
             net.train()
+            # The adversarial term may start later (VAEConfig.adversarial_start): reconstruction first.
+            adversarial = gan and epoch >= int(round(cfg.adversarial_start * cfg.epochs))
             if gan:
                 disc.train()
             sums = dict.fromkeys(_LOSS_KEYS, 0.0)
@@ -489,7 +491,7 @@ def _train_vae(ctx: _Run) -> dict[str, Any]:
                 loss_g = (cfg.texture_weight * terms["texture"] + cfg.geometry_weight * terms["geometry"]
                           + cfg.kl_weight * terms["kl"])
                 loss_d = None
-                if gan:
+                if adversarial:
                     # Real and fake in separate passes, so batch norm sees the same statistics here
                     # as in the generator's pass below (a mixed batch lets D tell them apart by that).
                     loss_d = 0.5 * (_gan_loss(cfg.gan_loss, disc_t(x), True)
@@ -505,7 +507,7 @@ def _train_vae(ctx: _Run) -> dict[str, Any]:
                 opt_g.zero_grad(set_to_none=True)
                 loss_g.backward()
                 opt_g.step()
-                if gan:
+                if adversarial:
                     opt_d.zero_grad(set_to_none=True)  # the generator's pass left gradients in D
                 now = {"total": loss_g, "discriminator": loss_d, **terms}
                 vals = {k: float(now[k].detach()) if now.get(k) is not None else 0.0 for k in _LOSS_KEYS}

@@ -14,6 +14,20 @@ Channels start at ``base_channels`` (32 in the paper) and double per block.  Six
 capped by ``max_channels``; the ``paper`` preset's cap and bottleneck width put the count near 9.6 M at
 the paper's region sizes (eyes 360x100, mouth 470x380): see :func:`parameter_count`.
 
+The fully connected bottleneck has no batch norm (``bottleneck_norm``, off by default; the paper's
+figure does not say).  With the paper's batch of 4, batch norm right after the 2-D latent normalises each
+feature over the four samples: a decoded patch then depends on the other latents in the batch, the
+latent's scale stops mattering (so the KL term can shrink it freely), and the running statistics used at
+inference disagree with what training saw.  Measured on a real clip (d18 mouth, 124x100, CPU preset):
+with it the texture MAE stalled at the mean training patch's (0.0139 vs 0.0128-0.0172) and the geometry
+got *worse* with training; without it both fell steadily.  The KL weight is on the per-texel scale of
+the reconstruction losses (means over texels), so ``2e-6`` ~ 1 / (3 H W) is the standard VAE; the
+earlier 1e-4 (50x that) let the posterior collapse (posterior sigma rose to the prior's).
+
+The CPU preset trains the first half of its epochs without the adversarial term: with a few thousand
+steps, a discriminator from the first step kept the reconstruction at the mean patch (d18 mouth, 40
+epochs: train texture MAE 0.0149 with it, 0.0104 without).
+
 Patches of any size are padded (edge replicate) to a multiple of ``2**blocks`` inside the network and
 cropped back; losses only see the real texels.  Vertices are normalised by the training frames' mean
 shape and one overall standard deviation.  After training, :meth:`VAERegionModel.fit_whitening` stores an
@@ -51,6 +65,7 @@ class VAEConfig:
     max_channels: int = 256  # cap on the doubling, which sets the parameter count (paper: ~9.6 M in all)
     geometry_hidden: tuple[int, ...] = (512, 256)  # widths of the geometry encoder layers (decoder mirrors)
     bottleneck: int = 64  # width of the fully connected layer that merges texture and geometry
+    bottleneck_norm: bool = False  # batch norm in the bottleneck's FC layers (off: see the module docstring)
     work_texels: int = 0  # 0: full resolution; else the texture path runs on the patch scaled to at most
     #                       this many texels (area down on the way in, bilinear up on the way out): CPU presets
     leak: float = 0.2  # LeakyReLU slope, everywhere (paper: 0.2)
@@ -59,8 +74,10 @@ class VAEConfig:
     texture_loss: str = "l1"  # "l1" or "l2": reconstruction loss on texels in [0, 1]
     texture_weight: float = 1.0  # weight of the texture reconstruction loss
     geometry_weight: float = 0.1  # weight of the MSE on normalised vertex coordinates
-    kl_weight: float = 1e-4  # beta: weight of the KL divergence (summed over latent axes, mean over batch)
+    kl_weight: float = 2e-6  # weight of the KL divergence (summed over latent axes, mean over batch); the
+    #                         texture loss is a per-texel mean, so ~1 / (3 H W) is the standard VAE (beta 1)
     adversarial_weight: float = 0.01  # weight of the generator's adversarial loss; 0 turns the GAN off
+    adversarial_start: float = 0.0  # share of the epochs trained without the GAN first (0: from the start)
     gan_loss: str = "bce"  # "bce" (the paper: real -> 1, fake -> 0) or "lsgan" (least squares)
     lr: float = 1e-4  # Adam learning rate, generator and discriminator (paper: 1e-4, default betas)
     batch_size: int = 4  # frames per step (per process under DDP) (paper: 4)
@@ -76,6 +93,8 @@ class VAEConfig:
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
         if self.blocks > 10:
             raise ValueError(f"blocks: at most 10, got {self.blocks}")
+        if not isinstance(self.bottleneck_norm, bool):
+            raise ValueError(f"bottleneck_norm: expected true or false, got {self.bottleneck_norm!r}")
         if not self.geometry_hidden or any(not isinstance(g, int) or g < 1 for g in self.geometry_hidden):
             raise ValueError(f"geometry_hidden: expected positive integers, got {self.geometry_hidden!r}")
         if self.texture_loss not in ("l1", "l2"):
@@ -86,6 +105,8 @@ class VAEConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+        if not (isinstance(self.adversarial_start, (int, float)) and 0 <= self.adversarial_start <= 1):
+            raise ValueError(f"adversarial_start: expected a share of the epochs in [0, 1], got {self.adversarial_start!r}")
         if not (isinstance(self.lr, (int, float)) and 0 < self.lr < 1):
             raise ValueError(f"lr: expected a number in (0, 1), got {self.lr!r}")
 
@@ -123,8 +144,10 @@ PRESETS: dict[str, VAEConfig] = {
     "paper": VAEConfig(),
     # CPU: a few hundred frames of a 512-texture region (mouth ~250x200) in about 30 minutes on 2 cores;
     # larger patches are worked on at 256x256 texels' worth.
+    # Adam at 1e-3: ten times the paper's rate, since a CPU run has a few thousand steps, not ~50,000.
     "cpu": VAEConfig(blocks=5, base_channels=16, max_channels=128, geometry_hidden=(256, 128), bottleneck=64,
-                     work_texels=65536, disc_channels=16, disc_max_channels=64, epochs=40),
+                     work_texels=65536, disc_channels=16, disc_max_channels=64, lr=1e-3, epochs=100,
+                     adversarial_start=0.5),
     # Tests: seconds on a tiny synthetic region.
     "tiny": VAEConfig(blocks=3, base_channels=8, max_channels=16, geometry_hidden=(32,), bottleneck=16,
                       disc_channels=8, disc_max_channels=16, lr=1e-3, epochs=2),
@@ -174,8 +197,9 @@ def parameter_count(cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: 
     hp, wp = padded_shape(work_shape(patch_shape, cfg.work_texels), cfg.blocks)
     feat = chans[-1] * (hp >> cfg.blocks) * (wp >> cfg.blocks)
     merged = feat + cfg.geometry_hidden[-1]
-    n += lin(merged, cfg.bottleneck) + bn(cfg.bottleneck) + 2 * lin(cfg.bottleneck, cfg.latent_dim)
-    n += lin(cfg.latent_dim, cfg.bottleneck) + bn(cfg.bottleneck) + lin(cfg.bottleneck, merged) + bn(merged)
+    fbn = bn if cfg.bottleneck_norm else (lambda c: 0)  # noqa: E731
+    n += lin(merged, cfg.bottleneck) + fbn(cfg.bottleneck) + 2 * lin(cfg.bottleneck, cfg.latent_dim)
+    n += lin(cfg.latent_dim, cfg.bottleneck) + fbn(cfg.bottleneck) + lin(cfg.bottleneck, merged) + fbn(merged)
     g = cfg.geometry_hidden[-1]
     for h in list(cfg.geometry_hidden[::-1][1:]):
         n += lin(g, h) + bn(h)
@@ -217,8 +241,10 @@ def nets():
         def forward(self, x):
             return self.body(x)
 
-    def dense(cin: int, cout: int, leak: float) -> nn.Sequential:
-        """linear, BN, LReLU."""
+    def dense(cin: int, cout: int, leak: float, norm: bool = True) -> nn.Sequential:
+        """linear, BN (unless ``norm`` is off), LReLU."""
+        if not norm:
+            return nn.Sequential(nn.Linear(cin, cout), nn.LeakyReLU(leak))
         return nn.Sequential(nn.Linear(cin, cout), nn.BatchNorm1d(cout), nn.LeakyReLU(leak))
 
     class VAENet(nn.Module):
@@ -239,12 +265,13 @@ def nets():
             self.tex_enc = nn.Sequential(*[EncoderBlock(a, b, leak) for a, b in zip([3, *chans[:-1]], chans, strict=True)])
             widths = [3 * vertex_count, *cfg.geometry_hidden]
             self.geo_enc = nn.Sequential(*[dense(a, b, leak) for a, b in zip(widths[:-1], widths[1:], strict=True)])
-            self.fc_enc = dense(feat + geo, cfg.bottleneck, leak)
+            bn = cfg.bottleneck_norm
+            self.fc_enc = dense(feat + geo, cfg.bottleneck, leak, bn)
             self.fc_mu = nn.Linear(cfg.bottleneck, cfg.latent_dim)
             self.fc_logvar = nn.Linear(cfg.bottleneck, cfg.latent_dim)
 
-            self.fc_dec = nn.Sequential(dense(cfg.latent_dim, cfg.bottleneck, leak),
-                                        dense(cfg.bottleneck, feat + geo, leak))
+            self.fc_dec = nn.Sequential(dense(cfg.latent_dim, cfg.bottleneck, leak, bn),
+                                        dense(cfg.bottleneck, feat + geo, leak, bn))
             outs = [*chans[::-1][1:], chans[0]]
             self.tex_dec = nn.Sequential(*[DecoderBlock(a, b, leak) for a, b in zip(chans[::-1], outs, strict=True)])
             self.to_rgb = nn.Conv2d(chans[0], 3, 3, padding=1)

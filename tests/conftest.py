@@ -79,6 +79,23 @@ def make_synthetic_head(root: Path, tex: int = 128, grid: int = 24) -> Path:
     return root
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _private_grid_cache(tmp_path_factory):
+    """Latent grids that tests build go to a temporary folder, never the user's ~/.cache/facerig.
+
+    Set in the environment so that subprocesses (``facerig serve`` in the CLI tests) inherit it.
+    """
+    import os
+
+    old = os.environ.get("FACERIG_CACHE")
+    os.environ["FACERIG_CACHE"] = str(tmp_path_factory.mktemp("facerig-cache"))
+    yield
+    if old is None:
+        os.environ.pop("FACERIG_CACHE", None)
+    else:
+        os.environ["FACERIG_CACHE"] = old
+
+
 @pytest.fixture(name="free_port")
 def free_port_fixture():
     """The :func:`free_port` function (importlib import mode: tests cannot import conftest)."""

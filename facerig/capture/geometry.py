@@ -38,84 +38,20 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from facerig.capture.camera import Pose, axis_angle, rodrigues
+from facerig.laplacian import (  # noqa: F401
+    MIN_COTANGENT_WEIGHT,
+    _edges,
+    _row_normalise,
+    cotangent_laplacian,
+    uniform_laplacian,
+)
 
 # ---------------------------------------------------------------------------------------------------
 # Laplacians and normals
 # ---------------------------------------------------------------------------------------------------
 
-# Lower bound on an edge's cotangent weight omega_ij.  Non-Delaunay edges (alpha + beta > pi) have a
-# negative cotangent sum, and a negative weight turns the Laplacian from an averaging operator into one
-# that can amplify oscillations, so the *sum* is clamped (not each cotangent: clamping each angle would
-# break the exact reproduction of linear functions on flat Delaunay meshes, where single angles are
-# often obtuse but every sum is non-negative).  If every edge of a vertex is clamped (a vertex whose
-# triangles are all degenerate) its normalised weights become uniform, which is a sane fallback.
-MIN_COTANGENT_WEIGHT = 1e-6
-
-
-def _edges(triangles: np.ndarray) -> np.ndarray:
-    """(3T, 2) directed edges of the triangles, in the order (0,1), (1,2), (2,0) per triangle."""
-    t = np.asarray(triangles, dtype=np.int64)
-    return np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
-
-
-def _row_normalise(omega: sp.spmatrix, n: int) -> sp.csr_matrix:
-    """Symmetric edge weights omega_ij -> Laplacian L with L_ij = omega_ij / sum_k omega_ik, L_ii = -1.
-
-    ``(L @ X)[i]`` is then eq. 5's delta_i = sum_j w_ij (x_j - x_i); rows sum to zero, so a translation
-    has zero Laplacian.  Isolated vertices get an all-zero row.
-    """
-    omega = sp.csr_matrix(omega)
-    total = np.asarray(omega.sum(axis=1)).ravel()
-    inv = np.divide(1.0, total, out=np.zeros(n), where=total > 0)
-    lap = sp.diags(inv) @ omega - sp.diags((total > 0).astype(np.float64))
-    return sp.csr_matrix(lap)
-
-
-def uniform_laplacian(vertices: np.ndarray, triangles: np.ndarray) -> sp.csr_matrix:
-    """(V, V) umbrella Laplacian: delta_i = mean of the one-ring neighbours minus x_i.
-
-    Topology only (``vertices`` gives the count); used by the paper's preprocessing to regularise the
-    refinement offsets, and a robust fallback where the geometry is too poor for cotangents.
-    """
-    n = len(vertices)
-    e = _edges(triangles)
-    adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-    adj = ((adj + adj.T) > 0).astype(np.float64)
-    return _row_normalise(adj, n)
-
-
-def cotangent_laplacian(
-    vertices: np.ndarray, triangles: np.ndarray, min_weight: float = MIN_COTANGENT_WEIGHT
-) -> sp.csr_matrix:
-    """(V, V) normalised cotangent Laplacian of eqs. 5-7.
-
-    omega_ij = cot(alpha_ij) + cot(beta_ij), the angles opposite edge ij in its two triangles (one
-    angle on a boundary edge), clamped below at ``min_weight`` (see ``MIN_COTANGENT_WEIGHT``);
-    w_ij = omega_ij / sum_k omega_ik; ``L @ X`` gives delta_i for every vertex.  Unlike the uniform
-    Laplacian it is (nearly) zero for any flat mesh, however irregular, so it penalises bending and not
-    the triangulation's own irregularity.  The sparsity pattern is symmetric; the values are not (each
-    row is normalised by its own vertex's weights).
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    t = np.asarray(triangles, dtype=np.int64)
-    n = len(v)
-    cots = []
-    for k in range(3):  # the angle at corner k is opposite the edge (k+1, k+2)
-        a, b, c = v[t[:, k]], v[t[:, (k + 1) % 3]], v[t[:, (k + 2) % 3]]
-        e1, e2 = b - a, c - a
-        cross = np.linalg.norm(np.cross(e1, e2), axis=1)
-        scale = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
-        # A degenerate (zero-area) triangle would give an infinite cotangent; bound |sin| away from 0.
-        cots.append(np.einsum("ij,ij->i", e1, e2) / np.maximum(cross, 1e-12 * np.maximum(scale, 1e-300)))
-    # Edge (1,2) is opposite corner 0, (2,0) opposite 1, (0,1) opposite 2: match _edges' order.
-    e = _edges(t)
-    w = np.concatenate([cots[2], cots[0], cots[1]])
-    # Summing both directions gives cot(alpha) + cot(beta) for interior edges, cot(alpha) on the boundary.
-    omega = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
-    omega = omega.tocsr()
-    omega.sum_duplicates()
-    omega.data = np.maximum(omega.data, min_weight)
-    return _row_normalise(omega, n)
+# MIN_COTANGENT_WEIGHT, uniform_laplacian and cotangent_laplacian live in facerig.laplacian (the runtime's
+# geometry blender needs them and must not import the capture pipeline); they are re-exported above.
 
 
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
