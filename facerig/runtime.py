@@ -36,6 +36,7 @@ from facerig.sinks.base import Frame, Sink, Topology
 
 log = logging.getLogger(__name__)
 
+PIPELINE_MARGIN_S = 0.002  # pipelined loop: a prepared frame should wait about this long for the GL stage
 STATUS_REFRESH_S = 0.1  # the status (OSC /facerig/status, the status line) is at most this old
 
 #: Endpoint flags of ``facerig serve`` -> (plugin group, plugin name).  Transports that are not built
@@ -392,35 +393,39 @@ class Server:
     def _run_pipelined(self, frames: int | None) -> int:
         """A worker prepares frames on the clock; this thread (which owns GL) finishes them in order.
 
-        The hand-over queue holds one frame, so at most two are in flight; the worker blocks on a full
-        queue (it is compute, not I/O) and the clock then counts the skipped slots as late.
+        At most two frames are in flight: the worker takes the next control snapshot only once this
+        thread has taken the previous frame (the slot is free), and then waits a little longer when
+        preparing is quicker than finishing, so that the snapshot is as fresh as it can be when the GL
+        stage picks the frame up (latency is then about one prepare plus one finish, not two finishes).
         """
         handoff: queue.Queue[Prepared | None] = queue.Queue(maxsize=1)
+        slot_free = threading.Event()
+        slot_free.set()
         failure: list[BaseException] = []
+        timing = {"prepare": 0.0, "finish": 0.0}  # moving averages in seconds; plain floats, GIL-atomic
 
         def work() -> None:
             try:
                 for _ in self._ticks(frames):
+                    while not slot_free.wait(0.1):
+                        if self.stop_event.is_set():
+                            return
+                    lead = timing["finish"] - timing["prepare"] - PIPELINE_MARGIN_S
+                    if lead > 0 and self.stop_event.wait(lead):
+                        return
+                    slot_free.clear()
+                    t0 = time.perf_counter()
                     prepared = self.preparer.prepare(self.control.snapshot())
-                    while not self.stop_event.is_set():
-                        try:
-                            handoff.put(prepared, timeout=0.1)
-                            break
-                        except queue.Full:
-                            continue
+                    timing["prepare"] += 0.2 * (time.perf_counter() - t0 - timing["prepare"])
+                    handoff.put(prepared)  # never blocks: the slot was free
             except BaseException as exc:  # surfaced in the GL thread below
                 failure.append(exc)
             finally:
-                while True:
-                    try:
-                        handoff.put(None, timeout=0.1)
-                        break
-                    except queue.Full:
-                        if self.stop_event.is_set():
-                            try:
-                                handoff.get_nowait()
-                            except queue.Empty:
-                                pass
+                slot_free.wait(1.0)
+                try:
+                    handoff.put_nowait(None)
+                except queue.Full:
+                    pass
 
         worker = threading.Thread(target=work, name="facerig-prepare", daemon=True)
         worker.start()
@@ -433,14 +438,18 @@ class Server:
                     if not worker.is_alive() and handoff.empty():
                         break
                     continue
+                slot_free.set()
                 if prepared is None:
                     break
+                t0 = time.perf_counter()
                 self._finish(prepared)
+                timing["finish"] += 0.2 * (time.perf_counter() - t0 - timing["finish"])
                 rendered += 1
                 self._after_frame()
         finally:
             if worker.is_alive():
                 self.stop_event.set()
+                slot_free.set()
             worker.join(timeout=5)
         if failure:
             raise failure[0]

@@ -24,9 +24,11 @@ got *worse* with training; without it both fell steadily.  The KL weight is on t
 the reconstruction losses (means over texels), so ``2e-6`` ~ 1 / (3 H W) is the standard VAE; the
 earlier 1e-4 (50x that) let the posterior collapse (posterior sigma rose to the prior's).
 
-The CPU preset trains the first half of its epochs without the adversarial term: with a few thousand
-steps, a discriminator from the first step kept the reconstruction at the mean patch (d18 mouth, 40
-epochs: train texture MAE 0.0149 with it, 0.0104 without).
+The CPU preset trains without the adversarial term: with the few thousand steps a CPU affords, every
+variant tried made the reconstruction worse (d18, 40 epochs, texture MAE train / val): mouth without the
+GAN 0.0104 / 0.0128; with it at 1e-2 from the start 0.0149 / 0.0148; at 1e-3 from epoch 20 0.0122 /
+0.0159; eyes 0.0105 at epoch 20 before the GAN (1e-2) joined, 0.0179 at epoch 40 after.  The paper
+preset keeps it (weight 1e-2; ``adversarial_start`` delays it if wanted).
 
 Patches of any size are padded (edge replicate) to a multiple of ``2**blocks`` inside the network and
 cropped back; losses only see the real texels.  Vertices are normalised by the training frames' mean
@@ -147,7 +149,7 @@ PRESETS: dict[str, VAEConfig] = {
     # Adam at 1e-3: ten times the paper's rate, since a CPU run has a few thousand steps, not ~50,000.
     "cpu": VAEConfig(blocks=5, base_channels=16, max_channels=128, geometry_hidden=(256, 128), bottleneck=64,
                      work_texels=65536, disc_channels=16, disc_max_channels=64, lr=1e-3, epochs=100,
-                     adversarial_start=0.5),
+                     adversarial_weight=0.0),
     # Tests: seconds on a tiny synthetic region.
     "tiny": VAEConfig(blocks=3, base_channels=8, max_channels=16, geometry_hidden=(32,), bottleneck=16,
                       disc_channels=8, disc_max_channels=16, lr=1e-3, epochs=2),
@@ -447,6 +449,21 @@ class VAERegionModel(RegionModel):
         self.whiten = (vecs @ np.diag(vals**-0.5) @ vecs.T).astype(np.float32)
         self._unwhiten = (vecs @ np.diag(vals**0.5) @ vecs.T).astype(np.float32)
         return ((mu - mean) @ self.whiten.astype(np.float64).T).astype(np.float32)
+
+    def rotated(self, rotation: np.ndarray, training_latents: np.ndarray | None = None) -> VAERegionModel:
+        """This model with latents ``z' = rotation @ z`` (in place; returns self): an orthogonal rotation keeps
+        them whitened, and gives the axes a meaning (e.g. gaze and openness).  ``training_latents`` is
+        accepted for the PCA model's signature; the VAE's bounds are the fixed -4..+4 box either way.
+        """
+        rotation = np.asarray(rotation, dtype=np.float64)
+        k = self.latent_dim
+        if rotation.shape != (k, k):
+            raise ValueError(f"rotation: expected shape ({k}, {k}), got {rotation.shape}")
+        if not np.allclose(rotation @ rotation.T, np.eye(k), atol=1e-6):
+            raise ValueError("rotation: must be orthogonal, or the latents would no longer be whitened")
+        self.whiten = (rotation @ self.whiten.astype(np.float64)).astype(np.float32)
+        self._unwhiten = (self._unwhiten.astype(np.float64) @ rotation.T).astype(np.float32)
+        return self
 
     def to(self, device: str) -> VAERegionModel:
         """Move the network (``"cpu"``, ``"cuda"``, ...) for decoding and encoding; returns self."""

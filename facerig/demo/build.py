@@ -107,9 +107,15 @@ class Face:
 # =======================================================================================================
 # Public API
 # =======================================================================================================
-def build_demo_head(out: Path, size: int = 512, grid: int = 9, progress: bool = True) -> Path:
+def build_demo_head(out: Path, size: int = 512, grid: int = 9, progress: bool = True,
+                    dataset: Path | None = None, dataset_grid: int = 15) -> Path:
     """Build the demo head into ``out`` (its files and region models rewritten): a ``size`` square
-    texture and a ``grid`` x ``grid`` virtual capture per region.  Returns ``out``."""
+    texture and a ``grid`` x ``grid`` virtual capture per region.  Returns ``out``.
+
+    ``dataset``: also write a training dataset in ``facerig prepare``'s format from a denser
+    ``dataset_grid`` x ``dataset_grid`` virtual capture (every 7th frame held out for validation), so the
+    neural region models can be trained for the demo head with ``facerig train`` like any captured head.
+    """
     from tqdm import tqdm
 
     from facerig_plugins.pca import PCARegionModel
@@ -160,7 +166,63 @@ def build_demo_head(out: Path, size: int = 512, grid: int = 9, progress: bool = 
     basis = deformation_basis(np.stack(deformations), BASIS_MODES)
     tex8 = np.clip(np.round(texture * 255.0), 0, 255).astype(np.uint8)
     save_head(out, spec, tex8, vertices, face.triangles, uvs, basis)
+    if dataset is not None:
+        write_dataset(Path(dataset), out, face, uvs, texmap, rois, capture, dataset_grid, progress)
     return out
+
+
+VAL_EVERY = 7  # dataset: every 7th virtual frame is a validation frame
+
+
+def write_dataset(root: Path, head_dir: Path, face: Face, uvs: np.ndarray, texmap: TextureMap,
+                  rois: dict[str, tuple[int, int, int, int]], capture: VirtualCapture, grid: int,
+                  progress: bool) -> Path:
+    """The virtual capture on a ``grid`` x ``grid`` expression grid, in the dataset format of facerig prepare.
+
+    One "clip" per region's sweep would mix the regions' frames; instead frame k of the clip ``virtual``
+    is the k-th grid point for both regions (their sweeps are independent, as in the paper's separate
+    takes per region).  ``params.json`` keeps each frame's expression parameters.
+    """
+    import json
+
+    from tqdm import tqdm
+
+    from facerig.capture.dataset import ClipEntry, FrameEntry, Manifest, RegionEntry, save_arrays
+
+    root = Path(root)
+    shutil.rmtree(root, ignore_errors=True)
+    values = grid_values(grid)
+    points = [(a, b) for a in values for b in values]
+    regions, params = [], {}
+    size = texmap.size
+    for name in ("eyes", "mouth"):
+        idx = vertices_in_roi(uvs, rois[name], size, size)
+        patches, verts = [], []
+        for a, b in tqdm(points, desc=f"virtual capture {name}", disable=not progress, unit="frame"):
+            prm = _params(name, a, b)
+            proxy = capture.proxy(name, prm)
+            patch = texmap.extract(rois[name], proxy[:, :2], lambda q, n=name, p=prm: capture.look(n, p, q))
+            patches.append(np.clip(np.round(patch * 255.0), 0, 255).astype(np.uint8))
+            verts.append(face.to_mesh(proxy)[idx].astype(np.float32))
+        save_arrays(root / "regions" / name / "virtual.safetensors",
+                    {"patches": np.stack(patches), "vertices": np.stack(verts),
+                     "frame": np.arange(len(points), dtype=np.int64)})
+        regions.append(RegionEntry(name, list(rois[name]), idx.tolist()))
+        params[name] = [list(_axis_targets(name, np.array([pt]))[0]) for pt in points]
+    frames = [FrameEntry("virtual", k, k / 30.0, True, "val" if k % VAL_EVERY == VAL_EVERY - 1 else "train")
+              for k in range(len(points))]
+    Manifest(texture_size=size, regions=regions, clips=[ClipEntry("virtual", "", 30.0, size, size, len(points))],
+             frames=frames).save(root)
+    (root / "params.json").write_text(json.dumps({"axes": {"eyes": ["gaze", "openness"], "mouth": ["smile", "opening"]},
+                                                  "targets": params}) + "\n")
+    shutil.copytree(head_dir, root / "head", ignore=shutil.ignore_patterns("regions"))
+    head_toml = root / "head" / "head.toml"
+    from facerig.config import dump_toml, read_toml
+
+    table = read_toml(head_toml)
+    table.pop("regions", None)
+    head_toml.write_text(dump_toml(table))
+    return root
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -173,10 +235,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=512, help="texture size in pixels (default 512)")
     parser.add_argument("--grid", type=int, default=9, help="expression grid per region (default 9)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--dataset", type=Path, help="also write a training dataset (facerig prepare's format) here")
+    parser.add_argument("--dataset-grid", type=int, default=15, help="expression grid of the dataset (default 15)")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
-        build_demo_head(args.out, size=args.size, grid=args.grid, progress=not args.quiet)
+        build_demo_head(args.out, size=args.size, grid=args.grid, progress=not args.quiet, dataset=args.dataset,
+                        dataset_grid=args.dataset_grid)
     except (ValueError, ImportError, RuntimeError) as exc:
         print(f"facerig.demo.build: {exc}", file=sys.stderr)
         return 1

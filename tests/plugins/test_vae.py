@@ -143,6 +143,22 @@ def test_latents_are_whitened_over_the_training_frames(model, data):
     np.testing.assert_allclose(z8, z, atol=0.05)
 
 
+def test_rotation_keeps_latents_whitened_and_decodes_the_same_faces(model, data, tmp_path):
+    import copy
+
+    z = model.encode_batch(*data)
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    rot = np.array([[c, -s_], [s_, c]])
+    turned = copy.deepcopy(model).rotated(rot)
+    zr = turned.encode_batch(*data)
+    np.testing.assert_allclose(zr, z @ rot.T, atol=1e-4)
+    np.testing.assert_allclose(np.cov(zr, rowvar=False, bias=True), np.eye(2), atol=1e-3)
+    for a, b in zip(model.decode_batch(z[:3]), turned.decode_batch(zr[:3]), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+    with pytest.raises(ValueError, match="orthogonal"):
+        turned.rotated(np.diag([1.0, 2.0]))
+
+
 def test_save_load_round_trip(model, data, tmp_path):
     path = model.save(tmp_path / "vae")
     cfg = json.loads((path / CONFIG_FILE).read_text())

@@ -125,12 +125,40 @@ def test_locate_is_exact_near_edges():
     np.testing.assert_array_equal(t, (pts.sum(1) > 4).astype(int))
 
 
+def test_dataset_from_the_virtual_capture_trains_vaes_into_the_head(tmp_path):
+    pytest.importorskip("mediapipe", reason="building the demo head needs mediapipe (FaceMesh)")
+    pytest.importorskip("skimage", reason="building the demo head needs scikit-image (the astronaut photo)")
+    from facerig.capture.dataset import Manifest, load_region_frames
+    from facerig.demo.neural import train_demo_vae
+    from facerig.plugins import Registry
+    from facerig.runtime import load_region_models
+
+    head_dir, ds = tmp_path / "head", tmp_path / "ds"
+    assert build.main(["--out", str(head_dir), "--size", "96", "--grid", "3", "--dataset", str(ds),
+                       "--dataset-grid", "4", "--quiet"]) == 0
+    manifest = Manifest.load(ds)
+    assert [f.split for f in manifest.frames].count("val") == 16 // build.VAL_EVERY
+    train = load_region_frames(ds, "mouth", "train")
+    assert train["patches"].dtype == np.uint8 and len(train["patches"]) == 16 - 16 // build.VAL_EVERY
+    train_demo_vae(ds, head_dir, preset="tiny", epochs=1, progress=False)
+    head = load_head(head_dir)
+    assert {r.plugin for r in head.regions} == {"vae"}
+    assert (head_dir / "regions" / "mouth_pca" / "model.safetensors").is_file()  # the PCA models kept aside
+    assert not (head_dir / ".train").exists()  # checkpoints stay out of the head
+    models = load_region_models(head, Registry())
+    patch, verts = models["eyes"].decode(np.float32([1.0, -1.0]))
+    assert patch.shape == (head.region("eyes").roi[3], head.region("eyes").roi[2], 3) and np.isfinite(verts).all()
+
+
 def test_committed_demo_head_loads_and_decodes():
+    from facerig.plugins import Registry
+    from facerig.runtime import load_region_models
+
     head = load_head(demo_head_path())
     assert [r.name for r in head.regions] == ["eyes", "mouth"]
     total = sum(p.stat().st_size for p in demo_head_path().rglob("*") if p.is_file())
-    assert total < 5_000_000
-    for name, model in _models(head).items():
+    assert total < 20_000_000
+    for name, model in load_region_models(head, Registry()).items():
         patches, verts = model.decode_batch(np.array([[0, 0], [-3, 3], [4, -4]], np.float32))
         roi = head.region(name).roi
         assert patches.shape == (3, roi[3], roi[2], 3)
