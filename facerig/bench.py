@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from facerig.netutil import free_port
+
 log = logging.getLogger(__name__)
 
 PAPER_REGIONS = {"eyes": (360, 100), "mouth": (470, 380)}  # width, height at a 1024 texture (paper §6)
@@ -101,20 +103,6 @@ def machine_info(gl_renderer: str, device: str) -> dict[str, Any]:
 
 
 # -- one run through the real server ------------------------------------------------------------------
-def _free_port() -> int:
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
-            t.bind(("127.0.0.1", 0))
-            port = t.getsockname()[1]
-            try:
-                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-                    u.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise OSError("no free port on 127.0.0.1")
-
-
 class _Sender(threading.Thread):
     """Moves every region's latent along a Lissajous path, one OSC message per region every ``period``."""
 
@@ -193,7 +181,7 @@ def run_pipeline(head_dir: Path, kind: str, frames: int, warmup: int, device: st
     from facerig.plugins import Registry
     from facerig.runtime import EndpointsConfig, RenderOptions, ServeConfig, Server
 
-    osc_port, pub_port = _free_port(), _free_port()
+    osc_port, pub_port = free_port(), free_port()
     pub = f"tcp://127.0.0.1:{pub_port}"
     full = kind == "full"
     cfg = ServeConfig(

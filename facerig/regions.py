@@ -167,3 +167,15 @@ def check_training_data(patches: np.ndarray, vertices: np.ndarray) -> int:
     if vertices.shape[0] != n:
         raise ValueError(f"vertices: {vertices.shape[0]} frames, but patches has {n}")
     return n
+
+
+def check_rotation(rotation: np.ndarray, latent_dim: int) -> np.ndarray:
+    """``rotation`` as float64 if it is an orthogonal (D, D) matrix (which keeps whitened latents whitened),
+    else ValueError naming what is wrong.  Used by the models' ``rotated``."""
+    rotation = np.asarray(rotation, dtype=np.float64)
+    k = latent_dim
+    if rotation.shape != (k, k):
+        raise ValueError(f"rotation: expected shape ({k}, {k}), got {rotation.shape}")
+    if not np.allclose(rotation @ rotation.T, np.eye(k), atol=1e-6):
+        raise ValueError("rotation: must be orthogonal, or the latents would no longer be whitened")
+    return rotation

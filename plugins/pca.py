@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from facerig.regions import RegionModel, check_training_data
+from facerig.regions import RegionModel, check_rotation, check_training_data
 
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
 EXTENT_MARGIN = 0.15  # fraction of the training latents' range a decode may go beyond it
@@ -161,12 +161,7 @@ class PCARegionModel(RegionModel):
         ``training_latents`` (N, D), in the unrotated axes, gives the rotated model its latent extent
         (a rotated box is not a box, so the extent is recomputed from the latents themselves).
         """
-        rotation = np.asarray(rotation, dtype=np.float64)
-        k = self.latent_dim
-        if rotation.shape != (k, k):
-            raise ValueError(f"rotation: expected shape ({k}, {k}), got {rotation.shape}")
-        if not np.allclose(rotation @ rotation.T, np.eye(k), atol=1e-6):
-            raise ValueError("rotation: must be orthogonal, or the latents would no longer be whitened")
+        rotation = check_rotation(rotation, self.latent_dim)
         return type(self)(
             mean_patch=self.mean_patch,
             mean_vertices=self.mean_vertices,

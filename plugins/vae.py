@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from facerig.regions import RegionModel
+from facerig.regions import RegionModel, check_rotation
 
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
 _EIG_FLOOR = 1e-10  # whitening: covariance eigenvalues below this (relative) are lifted to it
@@ -455,12 +455,7 @@ class VAERegionModel(RegionModel):
         them whitened, and gives the axes a meaning (e.g. gaze and openness).  ``training_latents`` is
         accepted for the PCA model's signature; the VAE's bounds are the fixed -4..+4 box either way.
         """
-        rotation = np.asarray(rotation, dtype=np.float64)
-        k = self.latent_dim
-        if rotation.shape != (k, k):
-            raise ValueError(f"rotation: expected shape ({k}, {k}), got {rotation.shape}")
-        if not np.allclose(rotation @ rotation.T, np.eye(k), atol=1e-6):
-            raise ValueError("rotation: must be orthogonal, or the latents would no longer be whitened")
+        rotation = check_rotation(rotation, self.latent_dim)
         self.whiten = (rotation @ self.whiten.astype(np.float64)).astype(np.float32)
         self._unwhiten = (self._unwhiten.astype(np.float64) @ rotation.T).astype(np.float32)
         return self

@@ -2,22 +2,7 @@
 
 from __future__ import annotations
 
-import socket
-
-
-def free_port() -> int:
-    """A port free for both UDP and TCP on 127.0.0.1 (OSC binds both)."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
-            t.bind(("127.0.0.1", 0))
-            port = t.getsockname()[1]
-            try:
-                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-                    u.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError("no free port")
+from facerig.netutil import free_port  # noqa: F401  (re-exported: tests import it from here)
 
 
 def make_face_video(path, n_frames: int = 24, size: int = 256, blank: tuple[int, ...] = (), fps: int = 25,
@@ -117,3 +102,22 @@ def make_multiview_take(folder, n_frames: int = 16, size: int = 256, yaw_deg: fl
             c.mux(packet)
         c.close()
     return paths, rig
+
+
+def list_sink(topology, queue_size: int = 8):
+    """A started in-memory sink whose ``frames`` list collects what it was sent (its own thread sends)."""
+    from facerig.sinks.base import Sink
+
+    class ListSink(Sink):
+        name = "list"
+
+        def _open(self):
+            self.frames = []
+
+        def _send(self, frame):
+            self.frames.append(frame)
+            return True
+
+    sink = ListSink("mem", topology, queue_size=queue_size)
+    sink.start()
+    return sink

@@ -10,6 +10,7 @@ from facerig.head import load_head
 from facerig.pipeline import DecodeOptions, ExactSource, GridSource
 from facerig.plugins import Registry
 from facerig.runtime import EndpointsConfig, ServeConfig, Server
+from helpers import list_sink
 
 pytestmark = pytest.mark.gl
 
@@ -64,23 +65,12 @@ def test_grid_is_read_back_from_the_disk_cache(synthetic_head, tmp_path):
 
 @pytest.mark.parametrize("depth", [1, 2])
 def test_run_renders_every_frame_in_order_at_either_depth(synthetic_head, tmp_path, depth):
-    from facerig.sinks.base import Sink, Topology
-
-    class ListSink(Sink):
-        name = "list"
-
-        def _open(self):
-            self.frames = []
-
-        def _send(self, frame):
-            self.frames.append(frame)
-            return True
+    from facerig.sinks.base import Topology
 
     server = _server(synthetic_head, tmp_path, pipeline_depth=depth, fps=500.0)
     server.start(wait_for_grids=True)
     head = load_head(synthetic_head)
-    sink = ListSink("mem", Topology(head.triangles, head.uvs), queue_size=64)
-    sink.start()
+    sink = list_sink(Topology(head.triangles, head.uvs), queue_size=64)
     server.sinks.append(sink)
     try:
         for k in range(3):

@@ -8,22 +8,11 @@ from facerig.errors import FacerigError
 from facerig.head import load_head
 from facerig.plugins import Registry
 from facerig.runtime import EndpointsConfig, ServeConfig, Server
-from facerig.sinks.base import Sink
+from helpers import list_sink
 
 pytestmark = pytest.mark.gl
 
 OFF = EndpointsConfig(osc="none", zmq_in="none", zmq_pull="none", zmq_out="none")
-
-
-class ListSink(Sink):
-    name = "list"
-
-    def _open(self):
-        self.frames = []
-
-    def _send(self, frame):
-        self.frames.append(frame)
-        return True
 
 
 @pytest.fixture
@@ -51,8 +40,7 @@ def test_frames_echo_the_control_message_and_reach_every_sink(server, synthetic_
     from facerig.sinks.base import Topology
 
     head = load_head(synthetic_head)
-    sink = ListSink("mem", Topology(head.triangles, head.uvs), queue_size=8)
-    sink.start()
+    sink = list_sink(Topology(head.triangles, head.uvs), queue_size=8)
     server.sinks.append(sink)
     server.control.apply(ControlEvent("t", (("mouth", 1, 9.0),), seq=41, t=123.0))
     frame = server.render_once()
