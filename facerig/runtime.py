@@ -402,7 +402,8 @@ class Server:
         slot_free = threading.Event()
         slot_free.set()
         failure: list[BaseException] = []
-        timing = {"prepare": 0.0, "finish": 0.0}  # moving averages in seconds; plain floats, GIL-atomic
+        # Moving averages (s) and when the GL stage expects to be free; plain floats, GIL-atomic updates.
+        timing = {"prepare": 0.0, "finish": 0.0, "busy_until": 0.0}
 
         def work() -> None:
             try:
@@ -410,7 +411,9 @@ class Server:
                     while not slot_free.wait(0.1):
                         if self.stop_event.is_set():
                             return
-                    lead = timing["finish"] - timing["prepare"] - PIPELINE_MARGIN_S
+                    # While the GL stage is busy with the previous frame, start only so early that this
+                    # one is ready just as it is free; when it is idle (a paced loop), start at once.
+                    lead = timing["busy_until"] - time.perf_counter() - timing["prepare"] - PIPELINE_MARGIN_S
                     if lead > 0 and self.stop_event.wait(lead):
                         return
                     slot_free.clear()
@@ -438,12 +441,14 @@ class Server:
                     if not worker.is_alive() and handoff.empty():
                         break
                     continue
-                slot_free.set()
+                t0 = time.perf_counter()
+                timing["busy_until"] = t0 + timing["finish"] if prepared is not None else 0.0
+                slot_free.set()  # after busy_until: the worker reads it as soon as the slot is free
                 if prepared is None:
                     break
-                t0 = time.perf_counter()
                 self._finish(prepared)
                 timing["finish"] += 0.2 * (time.perf_counter() - t0 - timing["finish"])
+                timing["busy_until"] = 0.0
                 rendered += 1
                 self._after_frame()
         finally:
