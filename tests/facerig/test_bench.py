@@ -43,3 +43,13 @@ def test_bench_writes_the_spec_fields_for_both_pipelines(synthetic_head, tmp_pat
 def test_bench_refuses_a_folder_without_a_head(tmp_path, capsys):
     assert main(["bench", "--head", str(tmp_path)]) == 1
     assert "head.toml" in capsys.readouterr().err
+
+
+def test_bench_on_cuda_without_a_gpu_is_one_clear_line(synthetic_head, capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present: the CUDA benchmark runs for real")
+    assert main(["bench", "--head", str(synthetic_head), "--device", "cuda", "--frames", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "CUDA" in err and "Traceback" not in err

@@ -157,7 +157,7 @@ def test_committed_demo_head_loads_and_decodes():
     head = load_head(demo_head_path())
     assert [r.name for r in head.regions] == ["eyes", "mouth"]
     total = sum(p.stat().st_size for p in demo_head_path().rglob("*") if p.is_file())
-    assert total < 20_000_000
+    assert total < 25_000_000  # two VAEs of the cpu preset (~18 MB) and the PCA models beside them
     for name, model in load_region_models(head, Registry()).items():
         patches, verts = model.decode_batch(np.array([[0, 0], [-3, 3], [4, -4]], np.float32))
         roi = head.region(name).roi
