@@ -24,6 +24,11 @@ got *worse* with training; without it both fell steadily.  The KL weight is on t
 the reconstruction losses (means over texels), so ``2e-6`` ~ 1 / (3 H W) is the standard VAE; the
 earlier 1e-4 (50x that) let the posterior collapse (posterior sigma rose to the prior's).
 
+The CPU preset also drops batch norm from the geometry path (``geometry_norm``; the paper preset keeps
+it): for the same reason as in the bottleneck, with batch 4 it made the geometry error *grow* during
+training (d18 mouth, 1,840 steps, normalised vertex MAE train 0.08 -> 0.32) and held the texture back;
+without it: geometry 0.076 train / 0.154 val, texture MAE 0.0089 / 0.0118 instead of 0.0125 / 0.0123.
+
 The CPU preset trains without the adversarial term: with the few thousand steps a CPU affords, every
 variant tried made the reconstruction worse (d18, 40 epochs, texture MAE train / val): mouth without the
 GAN 0.0104 / 0.0128; with it at 1e-2 from the start 0.0149 / 0.0148; at 1e-3 from epoch 20 0.0122 /
@@ -68,6 +73,7 @@ class VAEConfig:
     geometry_hidden: tuple[int, ...] = (512, 256)  # widths of the geometry encoder layers (decoder mirrors)
     bottleneck: int = 64  # width of the fully connected layer that merges texture and geometry
     bottleneck_norm: bool = False  # batch norm in the bottleneck's FC layers (off: see the module docstring)
+    geometry_norm: bool = True  # batch norm in the geometry path's layers (the paper's; off in the cpu preset)
     work_texels: int = 0  # 0: full resolution; else the texture path runs on the patch scaled to at most
     #                       this many texels (area down on the way in, bilinear up on the way out): CPU presets
     leak: float = 0.2  # LeakyReLU slope, everywhere (paper: 0.2)
@@ -95,8 +101,9 @@ class VAEConfig:
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
         if self.blocks > 10:
             raise ValueError(f"blocks: at most 10, got {self.blocks}")
-        if not isinstance(self.bottleneck_norm, bool):
-            raise ValueError(f"bottleneck_norm: expected true or false, got {self.bottleneck_norm!r}")
+        for name in ("bottleneck_norm", "geometry_norm"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         if not self.geometry_hidden or any(not isinstance(g, int) or g < 1 for g in self.geometry_hidden):
             raise ValueError(f"geometry_hidden: expected positive integers, got {self.geometry_hidden!r}")
         if self.texture_loss not in ("l1", "l2"):
@@ -149,7 +156,7 @@ PRESETS: dict[str, VAEConfig] = {
     # Adam at 1e-3: ten times the paper's rate, since a CPU run has a few thousand steps, not ~50,000.
     "cpu": VAEConfig(blocks=5, base_channels=16, max_channels=128, geometry_hidden=(256, 128), bottleneck=64,
                      work_texels=65536, disc_channels=16, disc_max_channels=64, lr=1e-3, epochs=100,
-                     adversarial_weight=0.0),
+                     adversarial_weight=0.0, geometry_norm=False),
     # Tests: seconds on a tiny synthetic region.
     "tiny": VAEConfig(blocks=3, base_channels=8, max_channels=16, geometry_hidden=(32,), bottleneck=16,
                       disc_channels=8, disc_max_channels=16, lr=1e-3, epochs=2),
@@ -192,9 +199,10 @@ def parameter_count(cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: 
         n += conv(cin, cout, 4) + bn(cout) + conv(cout, cout, 3) + bn(cout)
         cin = cout
     n += conv(chans[0], 3, 3)  # to RGB
+    gbn = bn if cfg.geometry_norm else (lambda c: 0)  # noqa: E731
     g = 3 * vertex_count
     for h in cfg.geometry_hidden:
-        n += lin(g, h) + bn(h)
+        n += lin(g, h) + gbn(h)
         g = h
     hp, wp = padded_shape(work_shape(patch_shape, cfg.work_texels), cfg.blocks)
     feat = chans[-1] * (hp >> cfg.blocks) * (wp >> cfg.blocks)
@@ -204,7 +212,7 @@ def parameter_count(cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: 
     n += lin(cfg.latent_dim, cfg.bottleneck) + fbn(cfg.bottleneck) + lin(cfg.bottleneck, merged) + fbn(merged)
     g = cfg.geometry_hidden[-1]
     for h in list(cfg.geometry_hidden[::-1][1:]):
-        n += lin(g, h) + bn(h)
+        n += lin(g, h) + gbn(h)
         g = h
     n += lin(g, 3 * vertex_count)
     return n
@@ -266,7 +274,8 @@ def nets():
 
             self.tex_enc = nn.Sequential(*[EncoderBlock(a, b, leak) for a, b in zip([3, *chans[:-1]], chans, strict=True)])
             widths = [3 * vertex_count, *cfg.geometry_hidden]
-            self.geo_enc = nn.Sequential(*[dense(a, b, leak) for a, b in zip(widths[:-1], widths[1:], strict=True)])
+            gn = cfg.geometry_norm
+            self.geo_enc = nn.Sequential(*[dense(a, b, leak, gn) for a, b in zip(widths[:-1], widths[1:], strict=True)])
             bn = cfg.bottleneck_norm
             self.fc_enc = dense(feat + geo, cfg.bottleneck, leak, bn)
             self.fc_mu = nn.Linear(cfg.bottleneck, cfg.latent_dim)
@@ -278,7 +287,7 @@ def nets():
             self.tex_dec = nn.Sequential(*[DecoderBlock(a, b, leak) for a, b in zip(chans[::-1], outs, strict=True)])
             self.to_rgb = nn.Conv2d(chans[0], 3, 3, padding=1)
             back = widths[::-1]  # geometry_hidden reversed, then 3V
-            self.geo_dec = nn.Sequential(*[dense(a, b, leak) for a, b in zip(back[:-2], back[1:-1], strict=True)],
+            self.geo_dec = nn.Sequential(*[dense(a, b, leak, gn) for a, b in zip(back[:-2], back[1:-1], strict=True)],
                                          nn.Linear(back[-2], back[-1]))
 
         def pad(self, x):
