@@ -269,17 +269,21 @@ def _check_head(dataset: Path, out_head: Path, manifest: Any, entry: Any):
 def _write_region(ctx: _Run, model: Any) -> Path:
     """Save the model folder, then point head.toml's entry for the region at it (both atomic)."""
     from facerig.config import dump_toml, to_table
-    from facerig.head import HEAD_FILE
+    from facerig.head import HEAD_FILE, load_head
 
     model.save(ctx.model_dir)
-    spec = ctx.head.spec
+    # Re-read head.toml now, not the copy from the start of training: another region may have been
+    # trained into the same head meanwhile (e.g. eyes and mouth in parallel) and must not be dropped.
+    spec = load_head(ctx.head_root).spec
     regions = [r for r in spec.regions if r.name != ctx.region]
     pos = next((i for i, r in enumerate(spec.regions) if r.name == ctx.region), len(regions))
     regions.insert(pos, ctx.spec)
     new = dataclasses.replace(spec, regions=tuple(regions))
     path = ctx.head_root / HEAD_FILE
-    tmp = path.with_name(f".{HEAD_FILE}.tmp")
-    tmp.write_text(dump_toml(to_table(new)))
+    fd, tmp = tempfile.mkstemp(prefix=f".{HEAD_FILE}.", dir=ctx.head_root)
+    with os.fdopen(fd, "w") as f:
+        f.write(dump_toml(to_table(new)))
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
     return ctx.model_dir
 
