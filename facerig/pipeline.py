@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -104,8 +104,13 @@ class DecodeOptions:
             raise ValueError(f"device: expected 'cpu' or 'cuda', got {self.device!r}")
 
 
+class GridCancelled(Exception):
+    """Raised inside a grid build when its ``cancelled`` callable says to stop (the server is closing)."""
+
+
 def grid_for(model: RegionModel, model_dir: Path | None, compositor: Compositor, name: str,
-             options: DecodeOptions, progress: bool = False) -> tuple[LatentGrid, float, bool]:
+             options: DecodeOptions, progress: bool = False,
+             cancelled: Callable[[], bool] | None = None) -> tuple[LatentGrid, float, bool]:
     """The region's grid from the disk cache, or built (and cached) now -> (grid, seconds, from_cache).
 
     The key covers the model's files, the grid size and the blend settings, so changing any of them
@@ -134,11 +139,15 @@ def grid_for(model: RegionModel, model_dir: Path | None, compositor: Compositor,
         if bar is not None:
             bar.n = done
             bar.refresh()
+        if cancelled is not None and cancelled():
+            raise GridCancelled(name)
 
-    grid = build_grid(model.decode_batch, lows, highs, options.grid_cells,
-                      blend_batch=lambda p: compositor.blend_patches(name, p), progress=tick)
-    if bar is not None:
-        bar.close()
+    try:
+        grid = build_grid(model.decode_batch, lows, highs, options.grid_cells,
+                          blend_batch=lambda p: compositor.blend_patches(name, p), progress=tick)
+    finally:
+        if bar is not None:
+            bar.close()
     if path is not None and key is not None:
         try:
             grid.save(path, key)

@@ -29,7 +29,16 @@ from facerig.control import ControlState, SmoothingConfig
 from facerig.controller import Controller, ControllerContext
 from facerig.errors import FacerigError
 from facerig.head import Head
-from facerig.pipeline import STAGES, DecodeOptions, ExactSource, GridSource, Prepared, Preparer, grid_for
+from facerig.pipeline import (
+    STAGES,
+    DecodeOptions,
+    ExactSource,
+    GridCancelled,
+    GridSource,
+    Prepared,
+    Preparer,
+    grid_for,
+)
 from facerig.plugins import CONTROLLERS, REGIONS, SINKS, Registry
 from facerig.regions import RegionModel, read_model_config
 from facerig.sinks.base import Frame, Sink, Topology
@@ -275,7 +284,9 @@ class Server:
                     return
                 try:
                     grid, secs, cached = grid_for(self.models[name], self.head.region_path(name), self.compositor,
-                                                  name, opts)
+                                                  name, opts, cancelled=self.stop_event.is_set)
+                except GridCancelled:
+                    return  # shutting down: a half-built grid is dropped, nothing was cached
                 except Exception as exc:  # a grid is an optimisation: keep decoding exactly
                     log.warning("region %s: no latent grid (%s); decoding every change instead", name, exc)
                     continue

@@ -101,3 +101,16 @@ def test_bad_decode_and_pipeline_settings_name_the_key(tmp_path):
         with pytest.raises(ConfigError, match=key.split(".")[-1]):
             load_serve_config(f)
     assert dataclasses.asdict(DecodeOptions())["cache"] == "grid"
+
+
+def test_closing_during_a_grid_build_does_not_wait_for_it(synthetic_head, tmp_path):
+    import time
+
+    server = _server(synthetic_head, tmp_path, cells=400)  # 160,000 decodes: minutes if not cancelled
+    server.start()
+    time.sleep(0.3)
+    t0 = time.perf_counter()
+    server.close()
+    assert time.perf_counter() - t0 < 5
+    assert not list((tmp_path / "grids").glob("*.safetensors"))  # nothing half-built was cached
+    assert all(isinstance(s, ExactSource) for s in server.preparer.sources.values())
