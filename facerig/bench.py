@@ -49,8 +49,6 @@ BENCH_TEXTURE = 1024
 # -- the benchmark head ---------------------------------------------------------------------------------
 def build_bench_head(root: Path, seed: int = 0, preset: str = "paper") -> Path:
     """Write the paper-sized benchmark head (see the module docstring) into ``root``; returns it."""
-    import dataclasses as dc
-
     from PIL import Image
 
     from facerig.head import RegionSpec, demo_head_path, load_head, save_head, vertices_in_roi
@@ -78,7 +76,7 @@ def build_bench_head(root: Path, seed: int = 0, preset: str = "paper") -> Path:
         model = vae.create(vae.preset_config(preset), patches, verts, preset=preset)
         model.save(root / "regions" / spec.name)
         regions.append(RegionSpec(spec.name, roi, "vae", f"regions/{spec.name}"))
-    spec = dc.replace(demo.spec, name="facerig-bench", regions=tuple(regions))
+    spec = dataclasses.replace(demo.spec, name="facerig-bench", regions=tuple(regions))
     return save_head(root, spec, tex, demo.vertices, demo.triangles, demo.uvs, demo.basis)
 
 
@@ -172,8 +170,12 @@ def _pct(values: list[float] | np.ndarray, q: float) -> float | None:
     return round(float(np.percentile(values, q)), 2) if len(values) else None
 
 
-def run_pipeline(head_dir: Path, kind: str, frames: int, warmup: int, device: str, options: dict[str, Any]) -> dict:
-    """Serve ``head_dir`` with the ``full`` or ``naive`` settings for ``frames`` frames; -> SPEC §7 fields."""
+def run_pipeline(head_dir: Path, kind: str, frames: int, warmup: int, device: str,
+                 options: dict[str, Any]) -> tuple[dict[str, Any], str]:
+    """Serve ``head_dir`` with the ``full`` or ``naive`` settings for ``frames`` frames.
+
+    -> (the SPEC §7 fields of this pipeline, the GL renderer's name).
+    """
     from facerig.compositor import BlendOptions
     from facerig.control import SmoothingConfig
     from facerig.head import load_head
@@ -245,9 +247,8 @@ def run_pipeline(head_dir: Path, kind: str, frames: int, warmup: int, device: st
         "grids": info,
         "settings": {"decode": dataclasses.asdict(cfg.decode), "blend": dataclasses.asdict(cfg.blend)},
         "sinks": sinks,
-        "_gl": gl,
     }
-    return out
+    return out, gl
 
 
 # -- what each speed-up costs -------------------------------------------------------------------------
@@ -259,7 +260,7 @@ def quality(head_dir: Path, grid_cells: int, device: str, samples: int = 16, cac
     """
     import torch
 
-    from facerig.compositor import BlendOptions, Compositor, RegionLayout
+    from facerig.compositor import BlendOptions, Compositor
     from facerig.decodecache import grid_error
     from facerig.head import load_head
     from facerig.pipeline import DecodeOptions, grid_for
@@ -269,8 +270,7 @@ def quality(head_dir: Path, grid_cells: int, device: str, samples: int = 16, cac
 
     head = load_head(head_dir)
     models = load_region_models(head, Registry())
-    layouts = [RegionLayout(r.name, r.roi, head.region_vertices[r.name]) for r in head.regions]
-    comp = Compositor(head.texture, head.vertices, head.triangles, head.uvs, head.basis, layouts, BlendOptions())
+    comp = Compositor.for_head(head, BlendOptions())
     out: dict[str, Any] = {}
     rng = np.random.default_rng(1)
     for name, model in models.items():
@@ -333,11 +333,9 @@ def bench(head: Path | None = None, frames: int = 300, naive_frames: int = 20, d
         from facerig.head import load_head
 
         spec = load_head(head)
-        full = run_pipeline(head, "full", frames, warmup=20, device=device, options=options)
-        naive = run_pipeline(head, "naive", naive_frames, warmup=2, device=device, options=options)
+        full, gl = run_pipeline(head, "full", frames, warmup=20, device=device, options=options)
+        naive, _ = run_pipeline(head, "naive", naive_frames, warmup=2, device=device, options=options)
         q = quality(head, grid_cells, device, cache_dir=options.get("cache_dir", "")) if with_quality else None
-    gl = full.pop("_gl")
-    naive.pop("_gl")
     result = {**{k: full[k] for k in ("fps", "frame_ms_p50", "frame_ms_p99", "latency_ms_p50", "latency_ms_p99",
                                       "pipeline_depth", "stages")},
               "full": full, "naive": naive,

@@ -145,6 +145,12 @@ class Compositor:
                 weight = np.clip(d / ramp, 0.0, 1.0) if ramp > 0 else np.ones_like(d)
                 self._vertex_weight[r.name] = weight.astype(np.float32)[:, None]
 
+    @classmethod
+    def for_head(cls, head, options: BlendOptions | None = None) -> Compositor:
+        """A compositor over a loaded :class:`facerig.head.Head`'s texture, mesh, basis and regions."""
+        layouts = [RegionLayout(r.name, r.roi, head.region_vertices[r.name]) for r in head.regions]
+        return cls(head.texture, head.vertices, head.triangles, head.uvs, head.basis, layouts, options)
+
     def _texture_blender(self, roi: tuple[int, int, int, int]):
         o = self.options
         if o.texture == "feather":
@@ -165,7 +171,7 @@ class Compositor:
 
     # -- state ------------------------------------------------------------------------------------------
     def store(self, name: str, blended: np.ndarray | None, vertices: np.ndarray | None) -> np.ndarray | None:
-        """Store region ``name``'s blended (H, W, 3) patch and/or its (V_r, 3) vertices.
+        """Store region ``name``'s blended (H, W, 3) float patch in [0, 1] and/or its (V_r, 3) vertices.
 
         Returns the patch as a fresh (H, W, 3) uint8 array (also written into :attr:`texture`), which the
         renderer can upload while the next frame is being prepared; None when no patch was given.
@@ -176,10 +182,7 @@ class Compositor:
             x, y, w, h = r.roi
             if blended.shape[:2] != (h, w):
                 raise ValueError(f"region {name!r}: patch is {blended.shape[1]}x{blended.shape[0]}, ROI is {w}x{h}")
-            if blended.dtype == np.uint8:
-                texels = np.array(blended[..., :3])
-            else:
-                texels = to_texels(blended)
+            texels = to_texels(blended)
             self.texture[y : y + h, x : x + w] = texels
         if vertices is not None:
             if vertices.shape != (len(r.vertex_indices), 3):

@@ -356,6 +356,12 @@ def figures(heads: Sequence[str | Path], dataset: str | Path, out_dir: str | Pat
     labels = [lab if labels.count(lab) == 1 else f"{lab}-{i}" for i, lab in enumerate(labels)]
     written: list[Path] = []
 
+    def save(fig, path: Path) -> None:
+        fig.tight_layout()
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+        written.append(path)
+
     # The latent preview, one per head and region.
     ticks = np.linspace(-4, 4, grid)
     for (head, models), label in zip(loaded, labels, strict=True):
@@ -370,11 +376,7 @@ def figures(heads: Sequence[str | Path], dataset: str | Path, out_dir: str | Pat
             ax.set_xlabel("z[0]")
             ax.set_ylabel("z[1]" if model.latent_dim > 1 else "")
             ax.set_title(f"{name}: {head.region(name).plugin} latent space, -4..+4 ({label})")
-            path = out_dir / f"manifold_{name}_{label}.png"
-            fig.tight_layout()
-            fig.savefig(path, dpi=80)
-            plt.close(fig)
-            written.append(path)
+            save(fig, out_dir / f"manifold_{name}_{label}.png")
 
     # Closed -> open, the heads in rows.
     regions = [r.name for r in loaded[0][0].regions]
@@ -409,11 +411,7 @@ def figures(heads: Sequence[str | Path], dataset: str | Path, out_dir: str | Pat
                       ["data"] + [f"{x:.2f}" for x in np.linspace(0, 1, steps)] + ["data"])
         ax.set_yticks([(th + 2) * i + th / 2 for i in range(len(rows))], row_labels)
         ax.set_title(f"{name}: closed (frame {int(data['frame'][i0])}) to open (frame {int(data['frame'][i1])})")
-        path = out_dir / f"interpolation_{name}.png"
-        fig.tight_layout()
-        fig.savefig(path, dpi=80)
-        plt.close(fig)
-        written.append(path)
+        save(fig, out_dir / f"interpolation_{name}.png")
     return written
 
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from facerig.compositor import BlendOptions, Compositor, RegionLayout
+from facerig.compositor import BlendOptions, Compositor
 from facerig.config import from_table, read_toml
 from facerig.control import ControlState, SmoothingConfig
 from facerig.controller import Controller, ControllerContext
@@ -177,7 +177,6 @@ class _Stats:
         self.latency_ms: deque[float] = deque(maxlen=300)
         self.frame_times: deque[float] = deque(maxlen=300)
         self.stages: dict[str, deque[float]] = {k: deque(maxlen=300) for k in STAGES}
-        self.decodes = 0
         self.late = 0
 
     def fps(self, now: float, window: float = 1.0) -> float:
@@ -197,11 +196,7 @@ class Server:
         self.models = load_region_models(head, registry)
         bounds = {name: m.latent_bounds for name, m in self.models.items()}
         self.control = ControlState(bounds, config.smoothing)
-        self.compositor = Compositor(
-            head.texture, head.vertices, head.triangles, head.uvs, head.basis,
-            [RegionLayout(r.name, r.roi, head.region_vertices[r.name]) for r in head.regions],
-            config.blend,
-        )
+        self.compositor = Compositor.for_head(head, config.blend)
         self.preparer = Preparer(self.compositor, {n: ExactSource(m, self.compositor, n) for n, m in self.models.items()})
         self.controllers: list[Controller] = []
         self.sinks: list[Sink] = []
@@ -228,7 +223,7 @@ class Server:
 
         cfg = self.config
         try:
-            self._configure_threads()
+            self._configure_compute()
             self.renderer = Renderer(
                 self.head.triangles, self.head.uvs, self.head.spec.camera, (cfg.width, cfg.height),
                 samples=cfg.render.samples, background=cfg.render.background,
@@ -258,8 +253,8 @@ class Server:
             self.close()
             raise
 
-    def _configure_threads(self) -> None:
-        """llvmpipe and torch share the cores: set both on purpose (MEASURED: they fight otherwise)."""
+    def _configure_compute(self) -> None:
+        """Thread counts for llvmpipe and torch (they share the cores and fight otherwise), and the decode device."""
         cfg = self.config
         if cfg.render.gl_threads > 0:
             os.environ["LP_NUM_THREADS"] = str(cfg.render.gl_threads)  # read when the GL context is made
@@ -348,7 +343,6 @@ class Server:
             seq=self.seq, t=now, pixels=pixels, vertices=prepared.vertices,
             latents=snap.latents, control_seq=snap.control_seq, control_t=snap.control_t,
         )
-        self.stats.decodes = self.preparer.decodes
         if not publish:
             return frame
         self.seq += 1
@@ -496,7 +490,7 @@ class Server:
             "latency_ms_p50": None if lat is None else round(float(np.percentile(lat, 50)), 2),
             "latency_ms_p99": None if lat is None else round(float(np.percentile(lat, 99)), 2),
             "late_frames": s.late,
-            "decodes": s.decodes,
+            "decodes": self.preparer.decodes,
             "smoothing": self.control.time_constant,
             "latents": {k: [float(x) for x in v] for k, v in self.preparer.decoded.items()},
             "stages_ms_p50": {k: round(float(np.percentile(v, 50)), 2) for k, v in s.stages.items() if v},

@@ -45,8 +45,7 @@ def demo():
 
 
 def _compositor(head, **kw):
-    layouts = [RegionLayout(r.name, r.roi, head.region_vertices[r.name]) for r in head.regions]
-    return Compositor(head.texture, head.vertices, head.triangles, head.uvs, head.basis, layouts, BlendOptions(**kw))
+    return Compositor.for_head(head, BlendOptions(**kw))
 
 
 def test_poisson_default_hides_a_lighting_seam_that_a_paste_shows(demo):

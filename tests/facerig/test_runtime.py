@@ -25,15 +25,15 @@ def server(synthetic_head):
 
 
 def test_regions_are_decoded_only_when_their_latent_moves(server):
-    start = server.stats.decodes  # both regions once at start
+    start = server.preparer.decodes  # both regions once at start
     assert start == 2
     for _ in range(5):
         server.render_once()
-    assert server.stats.decodes == start
+    assert server.preparer.decodes == start
     server.control.apply(ControlEvent("t", (("eyes", 0, 1.5),)))
     server.render_once()
     server.render_once()
-    assert server.stats.decodes == start + 1  # only the eyes, and only once
+    assert server.preparer.decodes == start + 1  # only the eyes, and only once
 
 
 def test_frames_echo_the_control_message_and_reach_every_sink(server, synthetic_head):
