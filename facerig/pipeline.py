@@ -104,6 +104,9 @@ class DecodeOptions:
             raise ValueError(f"device: expected 'cpu' or 'cuda', got {self.device!r}")
 
 
+GRID_BATCH = 2  # latents decoded per call while building a grid
+
+
 class GridCancelled(Exception):
     """Raised inside a grid build when its ``cancelled`` callable says to stop (the server is closing)."""
 
@@ -143,8 +146,11 @@ def grid_for(model: RegionModel, model_dir: Path | None, compositor: Compositor,
             raise GridCancelled(name)
 
     try:
+        # Small batches: ``cancelled`` is polled after each, so a shutdown waits for one batch at most
+        # (a batch of 8 paper-sized decodes is over a second on two busy cores).
         grid = build_grid(model.decode_batch, lows, highs, options.grid_cells,
-                          blend_batch=lambda p: compositor.blend_patches(name, p), progress=tick)
+                          blend_batch=lambda p: compositor.blend_patches(name, p), progress=tick,
+                          batch=GRID_BATCH)
     finally:
         if bar is not None:
             bar.close()
