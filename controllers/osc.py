@@ -24,8 +24,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from facerig.control import ControlEvent
-from facerig.controller import Controller, ControllerContext, parse_host_port
+from facerig.control.source import Controller, ControllerContext, parse_host_port
+from facerig.control.state import ControlEvent
 from facerig.errors import FacerigError
 from facerig.wire import control as wire_control
 from facerig.wire import osc as wire

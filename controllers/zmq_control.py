@@ -11,8 +11,8 @@ import logging
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
-from facerig.control import ControlEvent
-from facerig.controller import Controller, ControllerContext
+from facerig.control.source import Controller, ControllerContext
+from facerig.control.state import ControlEvent
 from facerig.errors import FacerigError
 from facerig.wire import control as wire
 

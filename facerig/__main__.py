@@ -1,5 +1,5 @@
 import sys
 
-from facerig.cli import main
+from facerig.cli.main import main
 
 sys.exit(main())

@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from facerig.regions import RegionModel, check_training_data
+from facerig.region_model import RegionModel, check_training_data
 
 log = logging.getLogger(__name__)
 

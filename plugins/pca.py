@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from facerig.regions import RegionModel, check_rotation, check_training_data
+from facerig.region_model import RegionModel, check_rotation, check_training_data
 
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
 EXTENT_MARGIN = 0.15  # fraction of the training latents' range a decode may go beyond it

@@ -56,7 +56,7 @@ from typing import Any
 
 import numpy as np
 
-from facerig.regions import RegionModel, check_rotation
+from facerig.region_model import RegionModel, check_rotation
 
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
 _EIG_FLOOR = 1e-10  # whitening: covariance eigenvalues below this (relative) are lifted to it
@@ -351,7 +351,7 @@ def nets():
 class VAERegionModel(RegionModel):
     """The paper's VAE: ``decode_batch`` and ``encode`` work in whitened latent units.
 
-    Build an untrained one with :meth:`create` (the trainer in :mod:`facerig.training` does), train
+    Build an untrained one with :meth:`create` (the trainer in :mod:`facerig.models.training` does), train
     ``model.net``, then call :meth:`fit_whitening` with the training frames before saving.
     """
 

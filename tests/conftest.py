@@ -110,7 +110,7 @@ def synthetic_head(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def gl_context():
     from facerig.errors import GLUnavailableError
-    from facerig.gl import create_context
+    from facerig.render.gl import create_context
 
     try:
         ctx = create_context()

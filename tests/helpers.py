@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from facerig.netutil import free_port  # noqa: F401  (re-exported: tests import it from here)
+from facerig.runtime.netutil import free_port  # noqa: F401  (re-exported: tests import it from here)
 
 
 def make_face_video(path, n_frames: int = 24, size: int = 256, blank: tuple[int, ...] = (), fps: int = 25,
@@ -15,9 +15,9 @@ def make_face_video(path, n_frames: int = 24, size: int = 256, blank: tuple[int,
     import numpy as np
 
     from facerig.head import demo_head_path, load_head
-    from facerig.plugins import Registry
-    from facerig.render import Renderer
-    from facerig.runtime import load_region_models
+    from facerig.registry import Registry
+    from facerig.render.renderer import Renderer
+    from facerig.runtime.server import load_region_models
 
     head = load_head(demo_head_path())
     models = load_region_models(head, Registry())

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from facerig.head import demo_head_path, load_head
-from facerig.render import look_at, perspective
+from facerig.render.renderer import look_at, perspective
 from facerig.tools.send import send
 from facerig.tools.tap import tap
 from helpers import free_port

@@ -3,7 +3,7 @@
 Head coordinates are the head asset's: millimetres (``metres_per_unit`` 0.001), x right, y up, z towards
 the viewer.  Camera coordinates are OpenCV's: x right, y down, z forward, so a frontal head has rotation
 ``diag(1, -1, -1)``.  Pixel (row i, column j) has its centre at (j + 0.5, i + 0.5), as in
-``facerig.raster``.  A pose maps head points into camera coordinates: ``X_cam = s * R @ X + t``.
+``facerig.geom.raster``.  A pose maps head points into camera coordinates: ``X_cam = s * R @ X + t``.
 """
 
 from __future__ import annotations
@@ -116,7 +116,7 @@ def pinhole_from_spec(spec, width: int, height: int) -> PinholeCamera:
     The renderer looks down -z with y up (OpenGL); OpenCV looks down +z with y down, hence the flip of y
     and z after the look-at.  Both put pixel j's centre at j + 0.5, so the intrinsics follow directly.
     """
-    from facerig.render import look_at
+    from facerig.render.renderer import look_at
 
     view = look_at(np.array(spec.position, float), np.array(spec.target, float), np.array(spec.up, float))
     w2c = np.diag([1.0, -1.0, -1.0, 1.0]) @ view

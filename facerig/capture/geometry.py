@@ -38,7 +38,7 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from facerig.capture.camera import Pose, axis_angle, rodrigues
-from facerig.laplacian import (  # noqa: F401
+from facerig.geom.laplacian import (  # noqa: F401
     MIN_COTANGENT_WEIGHT,
     _edges,
     _row_normalise,
@@ -50,7 +50,7 @@ from facerig.laplacian import (  # noqa: F401
 # Laplacians and normals
 # ---------------------------------------------------------------------------------------------------
 
-# MIN_COTANGENT_WEIGHT, uniform_laplacian and cotangent_laplacian live in facerig.laplacian (the runtime's
+# MIN_COTANGENT_WEIGHT, uniform_laplacian and cotangent_laplacian live in facerig.geom.laplacian (the runtime's
 # geometry blender needs them and must not import the capture pipeline); they are re-exported above.
 
 

@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from facerig.capture.camera import PinholeCamera
-from facerig.raster import image_sampler, rasterize
+from facerig.geom.raster import image_sampler, rasterize
 
 COST_SCALE = 1000  # integer cost units per unit of energy (the data term lies in [0, 1])
 INFINITE = 1_000_000  # stands for an infinite data cost; gco refuses terms above 1e7
@@ -132,7 +132,7 @@ def visibility(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per triangle: the visible fraction in ``camera`` and the projected area (full-resolution pixels^2).
 
-    The mesh is z-buffered with :func:`facerig.raster.rasterize` (key 1/z, which is affine in screen space,
+    The mesh is z-buffered with :func:`facerig.geom.raster.rasterize` (key 1/z, which is affine in screen space,
     so the test is perspective-correct) at the camera's resolution scaled down to at most ``max_size``
     pixels on the longer side.  The fraction is taken over 10 fixed interior sample points: a point counts
     where its pixel is won by the triangle itself, by nothing, or by a surface no nearer than the point by
@@ -514,7 +514,7 @@ def assemble_texture(
     """One frame's texture from its per-triangle cameras -> ((size, size, 3) float in [0, 1], (size, size) mask).
 
     Each texel whose triangle has a camera (label >= 0) maps through its UV barycentrics to the 3D point,
-    is projected into that camera and sampled with :func:`facerig.raster.image_sampler` (cubic spline).
+    is projected into that camera and sampled with :func:`facerig.geom.raster.image_sampler` (cubic spline).
     With ``poisson``, seams between differently labelled triangles are blended (module docstring).
     Texels off the mesh (or on unlabelled triangles) are 0 and False in the mask.  Works for one camera
     too (then there are no seams).  ``layout``: a precomputed :func:`uv_layout` for this size.
@@ -597,7 +597,7 @@ def render_view(
     background: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A textured mesh (texture uint8 or float in [0, 1]) as ``camera`` sees it, unlit and two-sided, with
-    facerig.raster -> ((H, W, 3) float, (H, W) coverage).  Perspective-correct UVs, bilinear texture lookup (row 0 = v 1): exactly the
+    facerig.geom.raster -> ((H, W, 3) float, (H, W) coverage).  Perspective-correct UVs, bilinear texture lookup (row 0 = v 1): exactly the
     projection :func:`assemble_texture` inverts, for synthetic ground truth."""
     v = np.asarray(vertices_world, dtype=np.float64)
     tri = np.asarray(triangles, dtype=np.int64)

@@ -124,7 +124,7 @@ def clip_name(path: Path, taken: set[str]) -> str:
 
 def detect_landmarks(info: ClipInfo, max_frames: int | None, progress) -> tuple[np.ndarray, np.ndarray]:
     """(N, 478, 3) landmarks (NaN where no face) and (N,) found flags."""
-    from facerig.facemesh import FaceMeshVideo
+    from facerig.capture.facemesh import FaceMeshVideo
 
     out, found = [], []
     with FaceMeshVideo() as fm:
@@ -600,7 +600,7 @@ def crop_drift(track: dict[str, np.ndarray], template: Template, camera: Pinhole
     mesh's projection; its UV there, in texels, should stay put while tracking holds.  Returns the
     per-step displacements of all such landmarks between consecutive tracked frames.
     """
-    from facerig.raster import locate
+    from facerig.geom.raster import locate
 
     ids = [v for v in SEMANTIC_LANDMARKS.values()
            if any(len(vertices_in_roi(template.uvs[[v]], roi, size, size)) for roi in rois.values())]

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facerig.facemesh import MESH_LANDMARKS
+from facerig.capture.facemesh import MESH_LANDMARKS
 from facerig.head import Head, demo_head_path, load_head
 
 # A few landmarks with a clear meaning (mesh vertex indices), for registration's landmark term and for

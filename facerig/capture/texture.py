@@ -15,7 +15,7 @@ import numpy as np
 from scipy import ndimage
 
 from facerig.capture.camera import PinholeCamera
-from facerig.raster import rasterize
+from facerig.geom.raster import rasterize
 
 
 @dataclass(frozen=True, eq=False)

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from facerig.capture.camera import FRONTAL, PinholeCamera, Pose, axis_angle, rodrigues
-from facerig.raster import rasterize
+from facerig.geom.raster import rasterize
 
 __all__ = [
     "DeformableModel", "FaceTracker", "TrackResult", "TrackingWeights", "initial_pose",

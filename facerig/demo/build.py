@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facerig.facemesh import (
+from facerig.capture.facemesh import (
     EYE_CHAINS,
     INNER_LOWER,
     INNER_UPPER,
@@ -59,8 +59,8 @@ from facerig.facemesh import (
     OUTER_UPPER,
     facemesh_landmarks,
 )
+from facerig.geom.raster import image_sampler, locate, rasterize
 from facerig.head import CameraSpec, HeadSpec, MeshSpec, RegionSpec, TextureSpec, save_head, vertices_in_roi
-from facerig.raster import image_sampler, locate, rasterize
 
 INTER_PUPIL_MM = 63.0  # an adult's typical pupil distance sets the scale of the photo
 UV_MARGIN = 0.03

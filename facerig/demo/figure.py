@@ -24,11 +24,11 @@ POSES = [  # (title, eyes xy, mouth xy)
 
 def render_poses(head_dir: Path, size: int = 384) -> list[np.ndarray]:
     """One frame per entry of :data:`POSES`, exact decodes (no grid), Poisson + Laplacian blending."""
-    from facerig.control import ControlEvent, SmoothingConfig
+    from facerig.compose.pipeline import DecodeOptions
+    from facerig.control.state import ControlEvent, SmoothingConfig
     from facerig.head import load_head
-    from facerig.pipeline import DecodeOptions
-    from facerig.plugins import Registry
-    from facerig.runtime import EndpointsConfig, ServeConfig, Server
+    from facerig.registry import Registry
+    from facerig.runtime.server import EndpointsConfig, ServeConfig, Server
 
     off = EndpointsConfig(osc="none", zmq_in="none", zmq_pull="none", zmq_out="none")
     cfg = ServeConfig(endpoints=off, width=size, height=size, smoothing=SmoothingConfig(time_constant=0),

@@ -33,9 +33,9 @@ def train_demo_vae(dataset: Path, head: Path, preset: str = "cpu", epochs: int |
     from facerig.capture.dataset import load_region_frames
     from facerig.config import dump_toml, read_toml
     from facerig.demo.build import orient_latents
-    from facerig.plugins import REGIONS as GROUP
-    from facerig.plugins import Registry
-    from facerig.training import train_region
+    from facerig.models.training import train_region
+    from facerig.registry import REGIONS as GROUP
+    from facerig.registry import Registry
 
     dataset, head = Path(dataset), Path(head)
     targets = json.loads((dataset / "params.json").read_text())["targets"]

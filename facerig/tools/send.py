@@ -11,7 +11,7 @@ import re
 import socket
 import time
 
-from facerig.controller import parse_host_port
+from facerig.control.source import parse_host_port
 from facerig.errors import FacerigError
 from facerig.wire import osc as wire
 

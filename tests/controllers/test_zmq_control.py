@@ -9,8 +9,8 @@ import msgpack
 import pytest
 import zmq
 
-from facerig.control import ControlState, SmoothingConfig
-from facerig.controller import ControllerContext
+from facerig.control.source import ControllerContext
+from facerig.control.state import ControlState, SmoothingConfig
 from facerig.errors import FacerigError
 from facerig_controllers.zmq_control import ZMQPullController, ZMQSubController
 

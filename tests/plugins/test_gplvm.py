@@ -11,7 +11,7 @@ import pytest
 from safetensors.numpy import load_file, save_file
 
 from facerig.errors import PluginError
-from facerig.regions import CONFIG_FILE, WEIGHTS_FILE
+from facerig.region_model import CONFIG_FILE, WEIGHTS_FILE
 from facerig_plugins.gplvm import GPLVMRegionModel
 from facerig_plugins.pca import PCARegionModel
 

@@ -12,7 +12,7 @@ import pytest
 from safetensors.numpy import load_file, save_file
 
 from facerig.errors import PluginError
-from facerig.regions import CONFIG_FILE, WEIGHTS_FILE
+from facerig.region_model import CONFIG_FILE, WEIGHTS_FILE
 from facerig_plugins.pca import PCARegionModel
 
 H, W, V, N = 6, 8, 5, 40

@@ -12,7 +12,7 @@ import pytest
 from safetensors.numpy import load_file, save_file
 
 from facerig.errors import PluginError
-from facerig.regions import CONFIG_FILE, WEIGHTS_FILE, RegionModel
+from facerig.region_model import CONFIG_FILE, WEIGHTS_FILE, RegionModel
 from facerig_plugins.vae import PRESETS, VAEConfig, VAERegionModel, padded_shape, parameter_count
 
 H, W, V, N = 13, 21, 7, 24  # odd sizes on purpose: the network pads and crops

@@ -1,7 +1,7 @@
 """Multi-view texture extraction against synthetic ground truth the project makes itself.
 
 The template head, textured with the demo head's texture (256 x 256), is rendered unlit by
-``multiview.render_view`` (facerig.raster, perspective-correct) from three cameras 35 degrees apart
+``multiview.render_view`` (facerig.geom.raster, perspective-correct) from three cameras 35 degrees apart
 (256 x 256 images) over six frames of a small head rotation.  The graph cut picks a camera per triangle
 and frame, the texture is re-assembled and compared with the ground truth on the covered texels.
 

@@ -6,7 +6,7 @@ import pytest
 from facerig.capture.camera import pinhole_from_spec
 from facerig.capture.texture import TextureAccumulator, UVMap, unwrap
 from facerig.head import demo_head_path, load_head
-from facerig.render import Renderer
+from facerig.render.renderer import Renderer
 
 
 @pytest.mark.gl

@@ -26,8 +26,8 @@ from facerig.capture.tracking import (
     _projection_jacobian,
     initial_pose,
 )
+from facerig.geom.raster import rasterize
 from facerig.head import demo_head_path, load_head
-from facerig.raster import rasterize
 
 N_FRAMES = 20
 

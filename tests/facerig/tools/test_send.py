@@ -5,8 +5,8 @@ import time
 
 import pytest
 
-from facerig.control import ControlState, SmoothingConfig
-from facerig.controller import ControllerContext
+from facerig.control.source import ControllerContext
+from facerig.control.state import ControlState, SmoothingConfig
 from facerig.errors import FacerigError
 from facerig.tools.send import parse_arg, send
 from facerig_controllers.osc import OSCController

@@ -1,0 +1,219 @@
+"""The CPU half of a frame: region latents -> blended patches and the head mesh.
+
+The frame loop (facerig.runtime.server) splits every frame into two stages so both cores stay busy:
+
+1. *prepare* (this module, any thread): take the control snapshot, get each moved region's blended patch
+   and vertices from its :class:`RegionSource`, store them in the compositor, blend the geometry;
+2. *finish* (the GL thread): upload the changed ROIs, render, read back, hand the frame to the sinks.
+
+With ``pipeline_depth = 2`` frame n+1 is prepared while frame n renders.  Each :class:`Prepared` holds
+fresh arrays (the texels of each changed ROI, the mesh), so the two stages never share a buffer that
+one of them is still writing.
+
+Region sources: :class:`ExactSource` decodes with the model and blends the patch (what the naive pipeline
+does every frame); :class:`GridSource` looks the latent up in a pre-decoded, pre-blended
+:class:`facerig.compose.decodecache.LatentGrid`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from facerig.compose.compositor import Compositor
+from facerig.compose.decodecache import DEFAULT_CELLS, LatentGrid, build_grid, cache_key, default_cache_dir
+from facerig.control.state import ControlSnapshot
+from facerig.region_model import RegionModel
+
+log = logging.getLogger(__name__)
+
+STAGES = ("decode_ms", "texture_blend_ms", "geometry_blend_ms", "render_ms", "readback_ms", "publish_ms")
+
+
+class RegionSource(Protocol):
+    """Latent -> (blended (H, W, 3) patch, float32 in [0, 1] or uint8; (V_r, 3) vertices), with timings."""
+
+    kind: str
+
+    def get(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """-> (blended patch, vertices, decode ms, blend ms)."""
+
+
+class ExactSource:
+    """Decode with the model, then blend: exact, and as slow as the model."""
+
+    kind = "exact"
+
+    def __init__(self, model: RegionModel, compositor: Compositor, name: str) -> None:
+        self.model, self.compositor, self.name = model, compositor, name
+
+    def get(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+        t0 = time.perf_counter()
+        patches, verts = self.model.decode_batch(np.asarray(z, np.float32).reshape(1, -1))
+        t1 = time.perf_counter()
+        blended = self.compositor.blend_patches(self.name, patches)[0]
+        t2 = time.perf_counter()
+        return blended, verts[0], (t1 - t0) * 1e3, (t2 - t1) * 1e3
+
+
+class GridSource:
+    """Bilinear lookup in a pre-decoded, pre-blended grid; the blend cost was paid when it was built."""
+
+    kind = "grid"
+
+    def __init__(self, grid: LatentGrid) -> None:
+        self.grid = grid
+        self._buffers = [np.empty((*grid.patch_shape, 3), np.float32) for _ in range(3)]
+        self._next = 0
+
+    def get(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+        t0 = time.perf_counter()
+        # Rotate through a few buffers: the compositor converts the patch to texels before the next call,
+        # but a caller may still hold the previous one.
+        buf = self._buffers[self._next]
+        self._next = (self._next + 1) % len(self._buffers)
+        patch, verts = self.grid.lookup(z, out=buf)
+        return patch, verts, (time.perf_counter() - t0) * 1e3, 0.0
+
+
+@dataclass(frozen=True)
+class DecodeOptions:
+    """How region latents become patches (``[decode]`` in the serve config)."""
+
+    cache: str = "grid"  # "grid": pre-decoded latent grid for 2-D models; "none": decode every change
+    grid_cells: int = DEFAULT_CELLS  # grid points per latent axis
+    cache_dir: str = ""  # "" = $FACERIG_CACHE or ~/.cache/facerig
+    torch_threads: int = 1  # torch's intra-op threads (decoding shares two cores with llvmpipe)
+    device: str = "cpu"  # where torch models decode ("cpu" or "cuda")
+
+    def validate(self) -> None:
+        if self.cache not in ("grid", "none"):
+            raise ValueError(f"cache: expected 'grid' or 'none', got {self.cache!r}")
+        if self.grid_cells < 2:
+            raise ValueError("grid_cells: must be at least 2")
+        if self.torch_threads < 1:
+            raise ValueError("torch_threads: must be at least 1")
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device: expected 'cpu' or 'cuda', got {self.device!r}")
+
+
+GRID_BATCH = 2  # latents decoded per call while building a grid
+
+
+class GridCancelled(Exception):
+    """Raised inside a grid build when its ``cancelled`` callable says to stop (the server is closing)."""
+
+
+def grid_for(model: RegionModel, model_dir: Path | None, compositor: Compositor, name: str,
+             options: DecodeOptions, progress: bool = False,
+             cancelled: Callable[[], bool] | None = None) -> tuple[LatentGrid, float, bool]:
+    """The region's grid from the disk cache, or built (and cached) now -> (grid, seconds, from_cache).
+
+    The key covers the model's files, the grid size and the blend settings, so changing any of them
+    rebuilds the grid instead of showing stale patches.
+    """
+    t0 = time.perf_counter()
+    lows, highs = model.latent_bounds[:, 0].astype(np.float64), model.latent_bounds[:, 1].astype(np.float64)
+    key = None
+    path = None
+    if model_dir is not None:
+        extra = {"cells": options.grid_cells, "blend": compositor.options.__dict__, "roi": compositor.regions[name].roi,
+                 "lows": lows.tolist(), "highs": highs.tolist(), "base": _texture_digest(compositor, name)}
+        key = cache_key(model_dir, extra)
+        root = Path(options.cache_dir) if options.cache_dir else default_cache_dir()
+        path = root / "grids" / f"{key[:32]}.safetensors"
+        grid = LatentGrid.load(path, key)
+        if grid is not None:
+            return grid, time.perf_counter() - t0, True
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=options.grid_cells**2, desc=f"decode grid {name}", unit="latent", leave=False)
+
+    def tick(done: int, total: int) -> None:
+        if bar is not None:
+            bar.n = done
+            bar.refresh()
+        if cancelled is not None and cancelled():
+            raise GridCancelled(name)
+
+    try:
+        # Small batches: ``cancelled`` is polled after each, so a shutdown waits for one batch at most
+        # (a batch of 8 paper-sized decodes is over a second on two busy cores).
+        grid = build_grid(model.decode_batch, lows, highs, options.grid_cells,
+                          blend_batch=lambda p: compositor.blend_patches(name, p), progress=tick,
+                          batch=GRID_BATCH)
+    finally:
+        if bar is not None:
+            bar.close()
+    if path is not None and key is not None:
+        try:
+            grid.save(path, key)
+        except OSError as exc:  # a read-only home still serves, it just rebuilds next time
+            log.warning("could not cache the %s grid at %s (%s)", name, path, exc)
+    return grid, time.perf_counter() - t0, False
+
+
+def _texture_digest(compositor: Compositor, name: str) -> str:
+    import hashlib
+
+    x, y, w, h = compositor.regions[name].roi
+    return hashlib.sha256(np.ascontiguousarray(compositor.base_texture[y : y + h, x : x + w]).tobytes()).hexdigest()
+
+
+@dataclass
+class Prepared:
+    """One frame's CPU-side result, handed from the prepare stage to the GL stage."""
+
+    snapshot: ControlSnapshot
+    texels: dict[str, tuple[tuple[int, int, int, int], np.ndarray]]  # changed ROIs: roi, (h, w, 3) uint8
+    vertices: np.ndarray  # (V, 3) float32 head mesh (a fresh array whenever it changed)
+    started: float  # perf_counter() when the prepare began
+    stages: dict[str, float] = field(default_factory=dict)
+
+
+class Preparer:
+    """Decode what moved, blend it in, blend the geometry.  One instance per loop; not re-entrant."""
+
+    def __init__(self, compositor: Compositor, sources: Mapping[str, RegionSource], always: bool = False) -> None:
+        self.compositor = compositor
+        self.sources = dict(sources)
+        self.always = always  # decode every region every frame (the naive reference pipeline)
+        self.decoded: dict[str, np.ndarray] = {}
+        self.decodes = 0
+        self.lock = threading.Lock()  # held while the compositor is written; status reads take it
+
+    def prepare(self, snapshot: ControlSnapshot) -> Prepared:
+        t0 = time.perf_counter()
+        decode = blend = 0.0
+        texels: dict[str, tuple[tuple[int, int, int, int], np.ndarray]] = {}
+        with self.lock:
+            for name, latent in snapshot.latents.items():
+                source = self.sources.get(name)
+                if source is None:
+                    continue
+                z = np.asarray(latent, dtype=np.float32)
+                last = self.decoded.get(name)
+                if not self.always and last is not None and np.array_equal(last, z):
+                    continue
+                patch, verts, d_ms, b_ms = source.get(z)
+                t1 = time.perf_counter()
+                out = self.compositor.store(name, patch, verts)
+                blend += b_ms + (time.perf_counter() - t1) * 1e3
+                decode += d_ms
+                texels[name] = (self.compositor.regions[name].roi, out)
+                self.decoded[name] = z
+                self.decodes += 1
+            t2 = time.perf_counter()
+            vertices = self.compositor.vertices
+            geometry = (time.perf_counter() - t2) * 1e3
+        return Prepared(snapshot, texels, vertices, t0,
+                        {"decode_ms": decode, "texture_blend_ms": blend, "geometry_blend_ms": geometry})

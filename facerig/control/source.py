@@ -1,0 +1,127 @@
+"""Base class of control sources.  It owns the thread, the lifecycle and the counters.
+
+A controller knows two things only: the control-event type and the write interface of the control
+state (:class:`ControlTarget`).  Plugins fill in ``_open`` (bind sockets; raise on failure so the user
+sees it at start), ``_run`` (the receive loop, which must return soon after ``stopping`` is set) and
+``_close``.  Bad input is counted with :meth:`count_bad`, never raised.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from abc import ABC, abstractmethod
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Protocol
+
+from facerig.control.state import ControlEvent
+
+log = logging.getLogger(__name__)
+
+
+class ControlTarget(Protocol):
+    """The part of the control state a controller may use."""
+
+    @property
+    def region_dims(self) -> dict[str, int]: ...
+
+    def apply(self, event: ControlEvent, at: float | None = None) -> None: ...
+
+    def set_smoothing(self, time_constant: float) -> None: ...
+
+
+@dataclass(frozen=True)
+class ControllerContext:
+    target: ControlTarget
+    status: Callable[[], dict[str, Any]] = field(default=lambda: {})
+
+
+class Controller(ABC):
+    """A source of control events running in its own named thread(s)."""
+
+    name: ClassVar[str]
+    #: The flag of ``facerig serve`` that sets this controller's endpoint, for messages.
+    flag: ClassVar[str] = ""
+
+    def __init__(self, endpoint: str, context: ControllerContext, options: Mapping[str, Any] | None = None):
+        self.endpoint = endpoint
+        self.context = context
+        self.options = dict(options or {})
+        self.stopping = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._lock = threading.Lock()
+        self._counts: Counter[str] = Counter()
+        self._bad: Counter[str] = Counter()
+
+    # -- hooks ------------------------------------------------------------------------------------
+    @abstractmethod
+    def _open(self) -> None:
+        """Bind sockets / open ports.  Raise FacerigError with a clear message on failure."""
+
+    @abstractmethod
+    def _run(self) -> None:
+        """The receive loop; return soon after ``self.stopping`` is set."""
+
+    def _close(self) -> None:
+        """Release what ``_open`` took."""
+
+    def _extra_threads(self) -> list[Callable[[], None]]:
+        """More loops to run in their own threads (e.g. a TCP accept loop beside a UDP loop)."""
+        return []
+
+    # -- lifecycle ----------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._open()
+        for i, target in enumerate([self._run, *self._extra_threads()]):
+            t = threading.Thread(target=self._guard, args=(target,), name=f"facerig-{self.name}-{i}", daemon=True)
+            self._threads.append(t)
+            t.start()
+
+    def _guard(self, target: Callable[[], None]) -> None:
+        try:
+            target()
+        except Exception:  # noqa: BLE001 - a crashed receive loop is logged; the server keeps running
+            if not self.stopping.is_set():
+                log.exception("controller %s stopped after an error", self.name)
+
+    def stop(self, timeout: float = 1.0) -> None:
+        self.stopping.set()
+        self._wake()
+        for t in self._threads:
+            t.join(timeout)
+        self._close()
+
+    def _wake(self) -> None:
+        """Unblock ``_run`` (close a socket, send to a self-pipe).  Default: nothing to do."""
+
+    # -- counters -----------------------------------------------------------------------------------
+    def count(self, what: str, n: int = 1) -> None:
+        with self._lock:
+            self._counts[what] += n
+
+    def count_bad(self, reason: str, detail: str = "") -> None:
+        with self._lock:
+            self._bad[reason] += 1
+            first = self._bad[reason] == 1
+        if first:
+            log.warning("%s: dropped bad input (%s)%s; further ones are only counted", self.name, reason,
+                        f": {detail}" if detail else "")
+
+    def stats(self) -> dict[str, Any]:
+        with self._lock:
+            return {"bad": sum(self._bad.values()), "bad_by_reason": dict(self._bad), **self._counts}
+
+    def emit(self, event: ControlEvent, at: float | None = None) -> None:
+        """Hand an event to the control state."""
+        self.context.target.apply(event, at)
+        self.count("applied")
+
+
+def parse_host_port(value: str, what: str) -> tuple[str, int]:
+    """``HOST:PORT`` -> (host, port); ValueError with a message naming ``what``."""
+    host, sep, port = value.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"{what}: expected HOST:PORT, got {value!r}")
+    return host.strip("[]") or "127.0.0.1", int(port)

@@ -1,0 +1,213 @@
+"""The renderer: a textured, lit head mesh drawn offscreen with moderngl, read back as RGB.
+
+It knows the mesh, the texture and the camera, nothing about regions or latents.  The projection is
+flipped vertically so the framebuffer's first row is the image's top row: ``read`` then returns pixels
+in stream order without a flip copy.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from facerig.head import CameraSpec
+from facerig.render.gl import create_context, renderer_name
+
+VERTEX_SHADER = """
+#version 330
+uniform mat4 mvp;
+uniform mat4 model_view;
+in vec3 in_position;
+in vec3 in_normal;
+in vec2 in_uv;
+out vec3 v_normal;
+out vec3 v_view_pos;
+out vec2 v_uv;
+void main() {
+    vec4 p = model_view * vec4(in_position, 1.0);
+    v_view_pos = p.xyz;
+    v_normal = mat3(model_view) * in_normal;
+    v_uv = vec2(in_uv.x, 1.0 - in_uv.y);  // texture rows are uploaded top row first
+    gl_Position = mvp * vec4(in_position, 1.0);
+}
+"""
+
+FRAGMENT_SHADER = """
+#version 330
+uniform sampler2D albedo;
+uniform vec3 light_dir;   // in view space, towards the light
+uniform float ambient;
+in vec3 v_normal;
+in vec3 v_view_pos;
+in vec2 v_uv;
+out vec4 f_color;
+void main() {
+    vec3 n = normalize(v_normal);
+    if (dot(n, -v_view_pos) < 0.0) n = -n;  // two-sided: the face mask has no back
+    float diffuse = max(dot(n, normalize(light_dir)), 0.0);
+    vec3 c = texture(albedo, v_uv).rgb * (ambient + (1.0 - ambient) * diffuse);
+    f_color = vec4(c, 1.0);
+}
+"""
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    f = target - eye
+    f = f / np.linalg.norm(f)
+    s = np.cross(f, up)
+    s = s / np.linalg.norm(s)
+    u = np.cross(s, f)
+    m = np.eye(4)
+    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
+    m[:3, 3] = -m[:3, :3] @ eye
+    return m
+
+
+def perspective(fov_y_deg: float, aspect: float, near: float, far: float) -> np.ndarray:
+    f = 1.0 / math.tan(math.radians(fov_y_deg) / 2.0)
+    m = np.zeros((4, 4))
+    m[0, 0], m[1, 1] = f / aspect, f
+    m[2, 2] = (far + near) / (near - far)
+    m[2, 3] = 2 * far * near / (near - far)
+    m[3, 2] = -1.0
+    return m
+
+
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals."""
+    v = vertices.astype(np.float32, copy=False)
+    fn = np.cross(v[triangles[:, 1]] - v[triangles[:, 0]], v[triangles[:, 2]] - v[triangles[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, triangles[:, k], fn)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return n
+
+
+class Renderer:
+    """Draws one mesh with one texture from the head's camera into an offscreen framebuffer."""
+
+    def __init__(
+        self,
+        triangles: np.ndarray,
+        uvs: np.ndarray,
+        camera: CameraSpec,
+        size: tuple[int, int] = (512, 512),
+        samples: int = 4,
+        background: tuple[float, float, float] = (0.08, 0.08, 0.09),
+        ctx=None,
+    ) -> None:
+        self.ctx = ctx or create_context()
+        # The framebuffer bound before us; bound again on release so the context never keeps a deleted
+        # framebuffer bound (creating the next framebuffer would then fail with GL_INVALID_OPERATION).
+        self._previous_fbo = self.ctx.fbo if self.ctx.fbo is not None else self.ctx.detect_framebuffer(0)
+        self.width, self.height = size
+        self.triangles = np.ascontiguousarray(triangles, dtype=np.int32)
+        self.vertex_count = len(uvs)
+        self.background = background
+        ctx = self.ctx
+        self.program = ctx.program(vertex_shader=VERTEX_SHADER, fragment_shader=FRAGMENT_SHADER)
+        self.vbo = ctx.buffer(reserve=self.vertex_count * 24, dynamic=True)
+        self.uvbo = ctx.buffer(np.ascontiguousarray(uvs, dtype=np.float32).tobytes())
+        self.ibo = ctx.buffer(self.triangles.tobytes())
+        self.vao = ctx.vertex_array(
+            self.program,
+            [(self.vbo, "3f 3f", "in_position", "in_normal"), (self.uvbo, "2f", "in_uv")],
+            index_buffer=self.ibo,
+            index_element_size=4,
+        )
+        samples = min(samples, ctx.max_samples) if samples > 1 else 0
+        self.samples = samples
+        self.fbo = ctx.simple_framebuffer((self.width, self.height), components=4, samples=samples)
+        self.resolve = (
+            ctx.simple_framebuffer((self.width, self.height), components=4) if samples else self.fbo
+        )
+        self._pixels = np.empty((self.height, self.width, 3), np.uint8)
+        self.texture = None
+        self.set_camera(camera)
+        self.program["light_dir"].value = (0.25, 0.45, 1.0)
+        self.program["ambient"].value = 0.55
+
+    @property
+    def gl_renderer(self) -> str:
+        return renderer_name(self.ctx)
+
+    def set_camera(self, camera: CameraSpec) -> None:
+        view = look_at(np.array(camera.position, float), np.array(camera.target, float), np.array(camera.up, float))
+        proj = perspective(camera.fov_y_deg, self.width / self.height, camera.near, camera.far)
+        flip = np.diag([1.0, -1.0, 1.0, 1.0])  # first framebuffer row = top of the image
+        mvp = flip @ proj @ view
+        self.program["mvp"].write(mvp.T.astype("f4").tobytes())
+        self.program["model_view"].write(view.T.astype("f4").tobytes())
+
+    def set_texture(self, texture: np.ndarray) -> None:
+        """Upload an (H, W, 3) uint8 texture, top row first; re-uses the GL texture when sizes match."""
+        h, w = texture.shape[:2]
+        data = np.ascontiguousarray(texture[..., :3], dtype=np.uint8)
+        if self.texture is None or self.texture.size != (w, h):
+            if self.texture is not None:
+                self.texture.release()
+            self.texture = self.ctx.texture((w, h), 3, data)
+            self.texture.build_mipmaps()
+            self.texture.filter = (self.ctx.LINEAR_MIPMAP_LINEAR, self.ctx.LINEAR)
+            self.texture.repeat_x = self.texture.repeat_y = False
+        else:
+            self.texture.write(data)
+            self.texture.build_mipmaps()
+
+    def set_texture_region(self, texture: np.ndarray, roi: tuple[int, int, int, int]) -> None:
+        """Upload only ``roi`` (x, y, w, h) of the full texture: the regions change, the rest does not."""
+        x, y, w, h = roi
+        self.set_texture_patch(texture[y : y + h, x : x + w], x, y)
+
+    def set_texture_patch(self, texels: np.ndarray, x: int, y: int) -> None:
+        """Upload an (h, w, 3) uint8 patch with its top-left corner at texel (x, y); mipmaps wait for
+        :meth:`finish_texture`, so several patches share one rebuild."""
+        h, w = texels.shape[:2]
+        data = np.ascontiguousarray(texels[..., :3], dtype=np.uint8)
+        self.texture.write(data, viewport=(x, y, w, h))
+
+    def finish_texture(self) -> None:
+        self.texture.build_mipmaps()
+
+    def draw(self, vertices: np.ndarray) -> None:
+        """Draw ``vertices`` (V, 3) with the current texture into the framebuffer (no readback yet)."""
+        if self.texture is None:
+            raise RuntimeError("set_texture() must be called before render()")
+        v = np.asarray(vertices, dtype=np.float32)
+        interleaved = np.concatenate([v, vertex_normals(v, self.triangles)], axis=1)
+        self.vbo.write(np.ascontiguousarray(interleaved, dtype=np.float32).tobytes())
+        self.fbo.use()
+        self.fbo.clear(*self.background, 1.0)
+        self.ctx.enable(self.ctx.DEPTH_TEST)
+        self.texture.use(0)
+        self.program["albedo"].value = 0
+        self.vao.render()
+        # Wait for the rasteriser here, so a timing of draw() is the rendering and one of read() the
+        # resolve and copy (the readback would wait for it anyway: no throughput is lost).
+        self.ctx.finish()
+
+    def read(self, out: np.ndarray | None = None) -> np.ndarray:
+        """Resolve (MSAA) and read the last drawn frame -> (H, W, 3) uint8, top row first.
+
+        The returned array is reused by the next call unless ``out`` is given.
+        """
+        if self.samples:
+            self.ctx.copy_framebuffer(self.resolve, self.fbo)
+        target = self._pixels if out is None else out
+        self.resolve.read_into(target, components=3, alignment=1)
+        return target
+
+    def render(self, vertices: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`draw` then :meth:`read`: ``vertices`` (V, 3) -> (H, W, 3) uint8, top row first."""
+        self.draw(vertices)
+        return self.read(out)
+
+    def release(self) -> None:
+        self._previous_fbo.use()
+        for obj in (self.vao, self.vbo, self.uvbo, self.ibo, self.fbo, self.texture):
+            if obj is not None:
+                obj.release()
+        if self.resolve is not self.fbo:
+            self.resolve.release()

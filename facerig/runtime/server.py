@@ -1,0 +1,517 @@
+"""The runtime behind ``facerig serve``: a fixed-rate frame loop that owns the clock.
+
+Per frame: snapshot the control state, get the moved regions' blended patches and vertices (from a
+pre-decoded latent grid, or by decoding), blend the geometry (facerig.compose.pipeline: the *prepare* stage),
+then upload, render, read back and hand the frame to every sink's bounded queue (the *finish* stage, in
+the thread that owns the GL context).  With ``pipeline_depth = 2`` a worker thread prepares frame n+1
+while frame n renders.  Controllers and sinks run in their own threads; nothing here waits on them.
+One status line a second goes to the log.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from facerig.compose.compositor import BlendOptions, Compositor
+from facerig.compose.pipeline import (
+    STAGES,
+    DecodeOptions,
+    ExactSource,
+    GridCancelled,
+    GridSource,
+    Prepared,
+    Preparer,
+    grid_for,
+)
+from facerig.config import from_table, read_toml
+from facerig.control.source import Controller, ControllerContext
+from facerig.control.state import ControlState, SmoothingConfig
+from facerig.errors import FacerigError
+from facerig.head import Head
+from facerig.region_model import RegionModel, read_model_config
+from facerig.registry import CONTROLLERS, REGIONS, SINKS, Registry
+from facerig.sinks.base import Frame, Sink, Topology
+
+log = logging.getLogger(__name__)
+
+PIPELINE_MARGIN_S = 0.002  # pipelined loop: a prepared frame should wait about this long for the GL stage
+STATUS_REFRESH_S = 0.1  # the status (OSC /facerig/status, the status line) is at most this old
+
+#: Endpoint flags of ``facerig serve`` -> (plugin group, plugin name).  Transports that are not built
+#: yet have no plugin; a value other than "none" for them is refused with one line.
+ENDPOINTS: dict[str, tuple[str, str | None]] = {
+    "osc": (CONTROLLERS, "osc"),
+    "vmc": (CONTROLLERS, None),
+    "zmq_in": (CONTROLLERS, "zmq_sub"),
+    "zmq_pull": (CONTROLLERS, "zmq_pull"),
+    "zmq_out": (SINKS, "zmq"),
+    "web": (SINKS, None),
+    "midi": (CONTROLLERS, None),
+}
+
+
+@dataclass(frozen=True)
+class EndpointsConfig:
+    """SPEC §4 defaults; "none" disables one.  VMC, web and MIDI arrive with later versions."""
+
+    osc: str = "127.0.0.1:9000"
+    vmc: str = "none"
+    zmq_in: str = "tcp://127.0.0.1:5557"
+    zmq_pull: str = "tcp://127.0.0.1:5558"
+    zmq_out: str = "tcp://127.0.0.1:5556"
+    web: str = "none"
+    midi: str = "none"
+
+
+@dataclass(frozen=True)
+class PluginInstance:
+    """An extra controller or sink from any installed distribution."""
+
+    plugin: str
+    endpoint: str
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class OSCOptions:
+    bundle_timetags: bool = False  # apply bundles at their time tag instead of immediately
+
+
+@dataclass(frozen=True)
+class SinkOptions:
+    queue_size: int = 2  # frames queued in front of each sink (drop oldest beyond)
+    sndhwm: int = 2  # ZeroMQ PUB high-water mark, in messages per subscriber
+    topology_every_s: float = 2.0
+
+    def validate(self) -> None:
+        if self.queue_size < 1:
+            raise ValueError("queue_size: must be at least 1")
+        if self.sndhwm < 1:
+            raise ValueError("sndhwm: must be at least 1")
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    samples: int = 4  # MSAA samples (0 or 1 turns it off)
+    background: tuple[float, float, float] = (0.08, 0.08, 0.09)
+    gl_threads: int = 0  # llvmpipe's rasteriser threads (LP_NUM_THREADS); 0 = Mesa's default (all cores)
+
+    def validate(self) -> None:
+        if self.gl_threads < 0:
+            raise ValueError("gl_threads: must be >= 0")
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """``facerig serve`` settings (configs/serve.toml documents every key)."""
+
+    head: str = ""  # head folder; empty = the built-in demo head
+    fps: float = 30.0
+    width: int = 512
+    height: int = 512
+    status_interval_s: float = 1.0
+    endpoints: EndpointsConfig = field(default_factory=EndpointsConfig)
+    smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
+    osc: OSCOptions = field(default_factory=OSCOptions)
+    sinks: SinkOptions = field(default_factory=SinkOptions)
+    render: RenderOptions = field(default_factory=RenderOptions)
+    blend: BlendOptions = field(default_factory=BlendOptions)
+    decode: DecodeOptions = field(default_factory=DecodeOptions)
+    pipeline_depth: int = 2  # 1: each frame start to finish; 2: prepare frame n+1 while frame n renders
+    controllers: tuple[PluginInstance, ...] = ()
+    outputs: tuple[PluginInstance, ...] = ()
+
+    def validate(self) -> None:
+        if not 0 < self.fps <= 1000:
+            raise ValueError("fps: must be in (0, 1000]")
+        for name in ("width", "height"):
+            if not 16 <= getattr(self, name) <= 8192:
+                raise ValueError(f"{name}: must be between 16 and 8192")
+        if self.status_interval_s <= 0:
+            raise ValueError("status_interval_s: must be positive")
+        if self.pipeline_depth not in (1, 2):
+            raise ValueError("pipeline_depth: must be 1 or 2")
+
+
+def load_serve_config(path: str | Path) -> ServeConfig:
+    return from_table(ServeConfig, read_toml(Path(path)), str(path))
+
+
+def load_region_models(head: Head, registry: Registry) -> dict[str, RegionModel]:
+    """Each region's model through its plugin, checked against the head's ROI and vertex set."""
+    models = {}
+    for spec in head.regions:
+        path = head.region_path(spec.name)
+        saved = read_model_config(path).get("plugin")
+        if saved != spec.plugin:
+            raise FacerigError(f"region {spec.name!r}: head.toml says plugin {spec.plugin!r}, {path} holds {saved!r}")
+        model = registry.get(REGIONS, spec.plugin).load(path)
+        x, y, w, h = spec.roi
+        if tuple(model.patch_shape) != (h, w):
+            raise FacerigError(f"region {spec.name!r}: model patch {model.patch_shape[1]}x{model.patch_shape[0]} "
+                               f"does not match roi {w}x{h} ({path})")
+        n = len(head.region_vertices[spec.name])
+        if model.vertex_count != n:
+            raise FacerigError(f"region {spec.name!r}: model has {model.vertex_count} vertices, the head's roi "
+                               f"selects {n} ({path})")
+        models[spec.name] = model
+    return models
+
+
+class _Stats:
+    """Rolling numbers for the status line and /facerig/status."""
+
+    def __init__(self) -> None:
+        self.frame_ms: deque[float] = deque(maxlen=300)
+        self.latency_ms: deque[float] = deque(maxlen=300)
+        self.frame_times: deque[float] = deque(maxlen=300)
+        self.stages: dict[str, deque[float]] = {k: deque(maxlen=300) for k in STAGES}
+        self.late = 0
+
+    def fps(self, now: float, window: float = 1.0) -> float:
+        recent = [t for t in self.frame_times if now - t <= window]
+        if len(recent) < 2:
+            return float(len(recent)) / window
+        return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-9)
+
+
+class Server:
+    """Loads the head and its plugins, then renders at a fixed rate until stopped."""
+
+    def __init__(self, config: ServeConfig, head: Head, registry: Registry) -> None:
+        self.config = config
+        self.head = head
+        self.registry = registry
+        self.models = load_region_models(head, registry)
+        bounds = {name: m.latent_bounds for name, m in self.models.items()}
+        self.control = ControlState(bounds, config.smoothing)
+        self.compositor = Compositor.for_head(head, config.blend)
+        self.preparer = Preparer(self.compositor, {n: ExactSource(m, self.compositor, n) for n, m in self.models.items()})
+        self.controllers: list[Controller] = []
+        self.sinks: list[Sink] = []
+        self.renderer = None
+        self.stats = _Stats()
+        self.seq = 0
+        self.stop_event = threading.Event()
+        self.grid_info: dict[str, dict[str, Any]] = {}
+        self._grid_thread: threading.Thread | None = None
+        self._last_applied = 0
+        self._next_update = 0.0
+        self._next_log: float | None = None
+        self._status_lock = threading.Lock()
+        self._status: dict[str, Any] = {}
+
+    # -- set-up -----------------------------------------------------------------------------------
+    def start(self, wait_for_grids: bool = False) -> None:
+        """Open the GL context, the sinks and the controllers; a failure closes what was opened.
+
+        Latent grids are built (or read from the disk cache) in a background thread; until a region's
+        grid is ready it is decoded exactly.  ``wait_for_grids`` blocks until they are (the benchmark).
+        """
+        from facerig.render.renderer import Renderer
+
+        cfg = self.config
+        try:
+            self._configure_compute()
+            self.renderer = Renderer(
+                self.head.triangles, self.head.uvs, self.head.spec.camera, (cfg.width, cfg.height),
+                samples=cfg.render.samples, background=cfg.render.background,
+            )
+            self.renderer.set_texture(self.compositor.texture)
+            self._finish(self.preparer.prepare(self.control.snapshot()), publish=False)
+            self._start_grids(wait_for_grids)
+            topology = Topology(self.head.triangles, self.head.uvs)
+            sink_opts = {"sndhwm": cfg.sinks.sndhwm, "topology_every_s": cfg.sinks.topology_every_s}
+            context = ControllerContext(self.control, self.status)
+            for key, (group, plugin) in ENDPOINTS.items():
+                value = getattr(cfg.endpoints, key)
+                if value == "none" or plugin is None:
+                    continue
+                cls = self.registry.get(group, plugin)
+                if group == SINKS:
+                    self._start_sink(cls(value, topology, cfg.sinks.queue_size, sink_opts))
+                else:
+                    opts = {"bundle_timetags": cfg.osc.bundle_timetags} if key == "osc" else {}
+                    self._start_controller(cls(value, context, opts))
+            for inst in cfg.controllers:
+                self._start_controller(self.registry.get(CONTROLLERS, inst.plugin)(inst.endpoint, context, inst.options))
+            for inst in cfg.outputs:
+                cls = self.registry.get(SINKS, inst.plugin)
+                self._start_sink(cls(inst.endpoint, topology, cfg.sinks.queue_size, {**sink_opts, **inst.options}))
+        except BaseException:
+            self.close()
+            raise
+
+    def _configure_compute(self) -> None:
+        """Thread counts for llvmpipe and torch (they share the cores and fight otherwise), and the decode device."""
+        cfg = self.config
+        if cfg.render.gl_threads > 0:
+            os.environ["LP_NUM_THREADS"] = str(cfg.render.gl_threads)  # read when the GL context is made
+        if "torch" in sys.modules:  # a torch model is loaded; numpy-only heads never import torch
+            import torch
+
+            torch.set_num_threads(cfg.decode.torch_threads)
+        for model in self.models.values():
+            if cfg.decode.device != "cpu" and hasattr(model, "to"):
+                model.to(cfg.decode.device)
+
+    def _start_grids(self, wait: bool) -> None:
+        """Swap each 2-D region's exact decoder for a latent grid once the grid is ready."""
+        opts = self.config.decode
+        todo = [n for n, m in self.models.items() if opts.cache == "grid" and m.latent_dim == 2]
+        if not todo:
+            return
+
+        def build() -> None:
+            for name in todo:
+                if self.stop_event.is_set():
+                    return
+                try:
+                    grid, secs, cached = grid_for(self.models[name], self.head.region_path(name), self.compositor,
+                                                  name, opts, cancelled=self.stop_event.is_set)
+                except GridCancelled:
+                    return  # shutting down: a half-built grid is dropped, nothing was cached
+                except Exception as exc:  # a grid is an optimisation: keep decoding exactly
+                    log.warning("region %s: no latent grid (%s); decoding every change instead", name, exc)
+                    continue
+                with self.preparer.lock:
+                    self.preparer.sources[name] = GridSource(grid)
+                self.grid_info[name] = {"cells": grid.shape[0], "seconds": round(secs, 2), "from_cache": cached}
+                log.info("region %s: latent grid %dx%d %s in %.1f s", name, *grid.shape,
+                         "read from the cache" if cached else "built", secs)
+
+        if wait:
+            build()
+        else:
+            self._grid_thread = threading.Thread(target=build, name="facerig-grids", daemon=True)
+            self._grid_thread.start()
+
+    def _start_sink(self, sink: Sink) -> None:
+        sink.start()
+        self.sinks.append(sink)
+        log.info("sink %s on %s", sink.name, getattr(sink, "bound_endpoint", sink.endpoint))
+
+    def _start_controller(self, controller: Controller) -> None:
+        controller.start()
+        self.controllers.append(controller)
+        log.info("controller %s on %s", controller.name, getattr(controller, "address", controller.endpoint))
+
+    def close(self) -> None:
+        self.stop_event.set()
+        for c in self.controllers:
+            c.stop()
+        for s in self.sinks:
+            s.stop()
+        self.controllers.clear()
+        self.sinks.clear()
+        if self._grid_thread is not None:
+            self._grid_thread.join(timeout=30)
+            self._grid_thread = None
+        if self.renderer is not None:
+            self.renderer.release()
+            self.renderer = None
+
+    # -- per frame ----------------------------------------------------------------------------------
+    def _finish(self, prepared: Prepared, publish: bool = True) -> Frame:
+        """The GL stage: upload the changed ROIs, render, read back, hand the frame to the sinks."""
+        r = self.renderer
+        t0 = time.perf_counter()
+        for roi, texels in prepared.texels.values():
+            r.set_texture_patch(texels, roi[0], roi[1])
+        if prepared.texels:
+            r.finish_texture()
+        r.draw(prepared.vertices)
+        t1 = time.perf_counter()
+        # A fresh array per frame: sinks read it from their own threads while the next frame renders.
+        pixels = np.empty((self.config.height, self.config.width, 3), np.uint8)
+        r.read(out=pixels)
+        t2 = time.perf_counter()
+        snap = prepared.snapshot
+        now = time.time()
+        frame = Frame(
+            seq=self.seq, t=now, pixels=pixels, vertices=prepared.vertices,
+            latents=snap.latents, control_seq=snap.control_seq, control_t=snap.control_t,
+        )
+        if not publish:
+            return frame
+        self.seq += 1
+        for sink in self.sinks:
+            sink.put(frame)
+        t3 = time.perf_counter()
+        s = self.stats
+        for k, v in prepared.stages.items():
+            s.stages[k].append(v)
+        s.stages["render_ms"].append((t1 - t0) * 1e3)
+        s.stages["readback_ms"].append((t2 - t1) * 1e3)
+        s.stages["publish_ms"].append((t3 - t2) * 1e3)
+        s.frame_ms.append((t3 - prepared.started) * 1e3)
+        s.frame_times.append(time.monotonic())
+        if snap.applied != self._last_applied:
+            self._last_applied = snap.applied
+            s.latency_ms.append(max(0.0, now - snap.control_t) * 1e3)
+        return frame
+
+    def render_once(self) -> Frame:
+        """One frame, start to finish: control snapshot -> prepare -> render -> sinks."""
+        return self._finish(self.preparer.prepare(self.control.snapshot()))
+
+    def run(self, frames: int | None = None) -> int:
+        """Render at ``config.fps`` until ``stop_event`` is set or ``frames`` frames were rendered."""
+        try:
+            if self.config.pipeline_depth == 2:
+                return self._run_pipelined(frames)
+            rendered = 0
+            for _ in self._ticks(frames):
+                self.render_once()
+                rendered += 1
+                self._after_frame()
+            return rendered
+        finally:
+            self._update_status()
+
+    def _ticks(self, frames: int | None):
+        """Yield once per frame slot at ``config.fps``; an overrun skips the missed slots (counted late)."""
+        period = 1.0 / self.config.fps
+        next_t = time.monotonic()
+        n = 0
+        while not self.stop_event.is_set() and (frames is None or n < frames):
+            yield n
+            n += 1
+            now = time.monotonic()
+            next_t += period
+            if next_t < now:  # overran: skip the missed slots instead of bursting to catch up
+                self.stats.late += int((now - next_t) / period) + 1
+                next_t = now
+            self.stop_event.wait(max(0.0, next_t - time.monotonic()))
+
+    def _run_pipelined(self, frames: int | None) -> int:
+        """A worker prepares frames on the clock; this thread (which owns GL) finishes them in order.
+
+        At most two frames are in flight: the worker takes the next control snapshot only once this
+        thread has taken the previous frame (the slot is free), and then waits a little longer when
+        preparing is quicker than finishing, so that the snapshot is as fresh as it can be when the GL
+        stage picks the frame up (latency is then about one prepare plus one finish, not two finishes).
+        """
+        handoff: queue.Queue[Prepared | None] = queue.Queue(maxsize=1)
+        slot_free = threading.Event()
+        slot_free.set()
+        failure: list[BaseException] = []
+        # Moving averages (s) and when the GL stage expects to be free; plain floats, GIL-atomic updates.
+        timing = {"prepare": 0.0, "finish": 0.0, "busy_until": 0.0}
+
+        def work() -> None:
+            try:
+                for _ in self._ticks(frames):
+                    while not slot_free.wait(0.1):
+                        if self.stop_event.is_set():
+                            return
+                    # While the GL stage is busy with the previous frame, start only so early that this
+                    # one is ready just as it is free; when it is idle (a paced loop), start at once.
+                    lead = timing["busy_until"] - time.perf_counter() - timing["prepare"] - PIPELINE_MARGIN_S
+                    if lead > 0 and self.stop_event.wait(lead):
+                        return
+                    slot_free.clear()
+                    t0 = time.perf_counter()
+                    prepared = self.preparer.prepare(self.control.snapshot())
+                    timing["prepare"] += 0.2 * (time.perf_counter() - t0 - timing["prepare"])
+                    handoff.put(prepared)  # never blocks: the slot was free
+            except BaseException as exc:  # surfaced in the GL thread below
+                failure.append(exc)
+            finally:
+                slot_free.wait(1.0)
+                try:
+                    handoff.put_nowait(None)
+                except queue.Full:
+                    pass
+
+        worker = threading.Thread(target=work, name="facerig-prepare", daemon=True)
+        worker.start()
+        rendered = 0
+        try:
+            while True:
+                try:
+                    prepared = handoff.get(timeout=0.1)
+                except queue.Empty:
+                    if not worker.is_alive() and handoff.empty():
+                        break
+                    continue
+                t0 = time.perf_counter()
+                timing["busy_until"] = t0 + timing["finish"] if prepared is not None else 0.0
+                slot_free.set()  # after busy_until: the worker reads it as soon as the slot is free
+                if prepared is None:
+                    break
+                self._finish(prepared)
+                timing["finish"] += 0.2 * (time.perf_counter() - t0 - timing["finish"])
+                timing["busy_until"] = 0.0
+                rendered += 1
+                self._after_frame()
+        finally:
+            if worker.is_alive():
+                self.stop_event.set()
+                slot_free.set()
+            worker.join(timeout=5)
+        if failure:
+            raise failure[0]
+        return rendered
+
+    def _after_frame(self) -> None:
+        """Refresh the status at most 10 times a second (percentiles are not free), log it once per interval."""
+        now = time.monotonic()
+        if now >= self._next_update:
+            self._next_update = now + STATUS_REFRESH_S
+            self._update_status()
+        if self._next_log is None:
+            self._next_log = now + self.config.status_interval_s
+        elif now >= self._next_log:
+            self._next_log = now + self.config.status_interval_s
+            log.info("%s", self.status_line())
+
+    # -- status -------------------------------------------------------------------------------------
+    def _update_status(self) -> None:
+        s = self.stats
+        fm = np.asarray(s.frame_ms) if s.frame_ms else np.zeros(1)
+        lat = np.asarray(s.latency_ms) if s.latency_ms else None
+        status = {
+            "frames": self.seq,
+            "fps": round(s.fps(time.monotonic()), 2),
+            "frame_ms_p50": round(float(np.percentile(fm, 50)), 2),
+            "frame_ms_p99": round(float(np.percentile(fm, 99)), 2),
+            "latency_ms_p50": None if lat is None else round(float(np.percentile(lat, 50)), 2),
+            "latency_ms_p99": None if lat is None else round(float(np.percentile(lat, 99)), 2),
+            "late_frames": s.late,
+            "decodes": self.preparer.decodes,
+            "smoothing": self.control.time_constant,
+            "latents": {k: [float(x) for x in v] for k, v in self.preparer.decoded.items()},
+            "stages_ms_p50": {k: round(float(np.percentile(v, 50)), 2) for k, v in s.stages.items() if v},
+            "decode": {n: src.kind for n, src in self.preparer.sources.items()},
+            "pipeline_depth": self.config.pipeline_depth,
+            "sinks": {x.name: x.stats() for x in self.sinks},
+            "sources": {c.name: c.stats() for c in self.controllers},
+        }
+        with self._status_lock:
+            self._status = status
+
+    def status(self) -> dict[str, Any]:
+        """A copy of the newest status (safe to call from controller threads)."""
+        with self._status_lock:
+            return dict(self._status)
+
+    def status_line(self) -> str:
+        st = self.status()
+        lat = st.get("latency_ms_p50")
+        drops = " ".join(f"{k}={v['dropped']}" for k, v in st.get("sinks", {}).items()) or "-"
+        bad = " ".join(f"{k}={v.get('bad', 0)}" for k, v in st.get("sources", {}).items()) or "-"
+        return (f"fps {st.get('fps', 0):5.1f} | frame {st.get('frame_ms_p50', 0):5.1f} ms "
+                f"(p99 {st.get('frame_ms_p99', 0):5.1f}) | latency {'-' if lat is None else f'{lat:.1f} ms'} "
+                f"| dropped {drops} | bad {bad}")

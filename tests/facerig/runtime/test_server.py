@@ -1,0 +1,80 @@
+"""The runtime in-process on the synthetic head: decode only what moved, echo control seq/t, sinks fed."""
+
+import numpy as np
+import pytest
+
+from facerig.control.state import ControlEvent, SmoothingConfig
+from facerig.errors import FacerigError
+from facerig.head import load_head
+from facerig.registry import Registry
+from facerig.runtime.server import EndpointsConfig, ServeConfig, Server
+from helpers import list_sink
+
+pytestmark = pytest.mark.gl
+
+OFF = EndpointsConfig(osc="none", zmq_in="none", zmq_pull="none", zmq_out="none")
+
+
+@pytest.fixture
+def server(synthetic_head):
+    cfg = ServeConfig(endpoints=OFF, width=96, height=96, smoothing=SmoothingConfig(time_constant=0))
+    s = Server(cfg, load_head(synthetic_head), Registry())
+    s.start()
+    yield s
+    s.close()
+
+
+def test_regions_are_decoded_only_when_their_latent_moves(server):
+    start = server.preparer.decodes  # both regions once at start
+    assert start == 2
+    for _ in range(5):
+        server.render_once()
+    assert server.preparer.decodes == start
+    server.control.apply(ControlEvent("t", (("eyes", 0, 1.5),)))
+    server.render_once()
+    server.render_once()
+    assert server.preparer.decodes == start + 1  # only the eyes, and only once
+
+
+def test_frames_echo_the_control_message_and_reach_every_sink(server, synthetic_head):
+    from facerig.sinks.base import Topology
+
+    head = load_head(synthetic_head)
+    sink = list_sink(Topology(head.triangles, head.uvs), queue_size=8)
+    server.sinks.append(sink)
+    server.control.apply(ControlEvent("t", (("mouth", 1, 9.0),), seq=41, t=123.0))
+    frame = server.render_once()
+    assert frame.control_seq == 41 and frame.control_t == 123.0
+    assert frame.latents["mouth"] == (0.0, 4.0)  # clamped to the model's bounds
+    assert frame.pixels.shape == (96, 96, 3)
+    assert frame.vertices.shape == head.vertices.shape
+    frame2 = server.render_once()
+    assert frame2.seq == frame.seq + 1
+    assert frame2.pixels is not frame.pixels  # a fresh array per frame: sinks may still hold the last
+    server.sinks.remove(sink)
+    import time
+
+    deadline = time.time() + 5
+    while sink.sent < 2 and time.time() < deadline:
+        time.sleep(0.01)
+    sink.stop()
+    assert [f.seq for f in sink.frames] == [frame.seq, frame2.seq]
+
+
+def test_status_reports_counts(server):
+    server.run(frames=3)
+    st = server.status()
+    assert st["frames"] == 3 and st["decodes"] == 2
+    assert "fps" in server.status_line()
+
+
+def test_a_model_that_does_not_fit_its_roi_is_refused(synthetic_head, tmp_path):
+    import shutil
+
+    d = tmp_path / "h"
+    shutil.copytree(synthetic_head, d)
+    text = (d / "head.toml").read_text()
+    (d / "head.toml").write_text(text.replace("roi = [24, 30, 80, 22]", "roi = [24, 30, 80, 20]"))
+    with pytest.raises(FacerigError, match="region 'eyes': model patch 80x22 does not match roi 80x20"):
+        Server(ServeConfig(endpoints=OFF), load_head(d), Registry())
+    assert np.all(load_head(d).texture >= 0)
