@@ -12,9 +12,13 @@ import importlib.metadata as md
 import logging
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from facerig.errors import PluginError
+from facerig.errors import FacerigError, PluginError
+from facerig.region_model import RegionModel, read_model_config
+
+if TYPE_CHECKING:
+    from facerig.head import Head
 
 log = logging.getLogger(__name__)
 
@@ -132,3 +136,24 @@ class Registry:
                 return info.obj
         known = ", ".join(self.names(group)) or "none"
         raise PluginError(f"no {group} plugin named {name!r} (installed: {known})")
+
+
+def load_region_models(head: Head, registry: Registry) -> dict[str, RegionModel]:
+    """Each region's model through its plugin, checked against the head's ROI and vertex set."""
+    models = {}
+    for spec in head.regions:
+        path = head.region_path(spec.name)
+        saved = read_model_config(path).get("plugin")
+        if saved != spec.plugin:
+            raise FacerigError(f"region {spec.name!r}: head.toml says plugin {spec.plugin!r}, {path} holds {saved!r}")
+        model = registry.get(REGIONS, spec.plugin).load(path)
+        x, y, w, h = spec.roi
+        if tuple(model.patch_shape) != (h, w):
+            raise FacerigError(f"region {spec.name!r}: model patch {model.patch_shape[1]}x{model.patch_shape[0]} "
+                               f"does not match roi {w}x{h} ({path})")
+        n = len(head.region_vertices[spec.name])
+        if model.vertex_count != n:
+            raise FacerigError(f"region {spec.name!r}: model has {model.vertex_count} vertices, the head's roi "
+                               f"selects {n} ({path})")
+        models[spec.name] = model
+    return models

@@ -15,9 +15,8 @@ def make_face_video(path, n_frames: int = 24, size: int = 256, blank: tuple[int,
     import numpy as np
 
     from facerig.head import demo_head_path, load_head
-    from facerig.registry import Registry
+    from facerig.registry import Registry, load_region_models
     from facerig.render.renderer import Renderer
-    from facerig.runtime.server import load_region_models
 
     head = load_head(demo_head_path())
     models = load_region_models(head, Registry())

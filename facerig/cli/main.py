@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _serve_config(args: argparse.Namespace):
-    from facerig.runtime.server import ENDPOINTS, ServeConfig, load_serve_config
+    from facerig.runtime.config import ENDPOINTS, ServeConfig, load_serve_config
 
     cfg = load_serve_config(args.config) if args.config else ServeConfig()
     endpoints = cfg.endpoints

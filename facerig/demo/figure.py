@@ -28,7 +28,8 @@ def render_poses(head_dir: Path, size: int = 384) -> list[np.ndarray]:
     from facerig.control.state import ControlEvent, SmoothingConfig
     from facerig.head import load_head
     from facerig.registry import Registry
-    from facerig.runtime.server import EndpointsConfig, ServeConfig, Server
+    from facerig.runtime.config import EndpointsConfig, ServeConfig
+    from facerig.runtime.server import Server
 
     off = EndpointsConfig(osc="none", zmq_in="none", zmq_pull="none", zmq_out="none")
     cfg = ServeConfig(endpoints=off, width=size, height=size, smoothing=SmoothingConfig(time_constant=0),

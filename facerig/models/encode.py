@@ -81,8 +81,7 @@ def encode_video(
     from facerig.capture.video import frames, probe
     from facerig.geom.raster import rasterize
     from facerig.head import load_head
-    from facerig.registry import Registry
-    from facerig.runtime.server import load_region_models
+    from facerig.registry import Registry, load_region_models
 
     out_file = Path(out_file)
     fmt = track_format(out_file)

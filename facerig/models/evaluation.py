@@ -144,8 +144,7 @@ def split_metrics(model, patches_u8: np.ndarray, vertices: np.ndarray, metres_pe
 # -- head / dataset ------------------------------------------------------------------------------------
 def _load(head_dir: str | Path, registry=None):
     from facerig.head import load_head
-    from facerig.registry import Registry
-    from facerig.runtime.server import load_region_models
+    from facerig.registry import Registry, load_region_models
 
     head = load_head(head_dir)
     if not head.regions:

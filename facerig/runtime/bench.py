@@ -181,7 +181,8 @@ def run_pipeline(head_dir: Path, kind: str, frames: int, warmup: int, device: st
     from facerig.control.state import SmoothingConfig
     from facerig.head import load_head
     from facerig.registry import Registry
-    from facerig.runtime.server import EndpointsConfig, RenderOptions, ServeConfig, Server
+    from facerig.runtime.config import EndpointsConfig, RenderOptions, ServeConfig
+    from facerig.runtime.server import Server
 
     osc_port, pub_port = free_port(), free_port()
     pub = f"tcp://127.0.0.1:{pub_port}"
@@ -265,8 +266,7 @@ def quality(head_dir: Path, grid_cells: int, device: str, samples: int = 16, cac
     from facerig.compose.pipeline import DecodeOptions, grid_for
     from facerig.compose.texblend import TextureBlender
     from facerig.head import load_head
-    from facerig.registry import Registry
-    from facerig.runtime.server import load_region_models
+    from facerig.registry import Registry, load_region_models
 
     head = load_head(head_dir)
     models = load_region_models(head, Registry())

@@ -7,7 +7,7 @@ import pytest
 
 from facerig.config import dump_toml, from_table, read_toml, to_table
 from facerig.errors import ConfigError
-from facerig.runtime.server import ServeConfig, load_serve_config
+from facerig.runtime.config import ServeConfig, load_serve_config
 
 CONFIGS = Path(__file__).parents[2] / "configs"
 

@@ -9,7 +9,8 @@ from facerig.compose.pipeline import DecodeOptions, ExactSource, GridSource
 from facerig.control.state import ControlEvent, SmoothingConfig
 from facerig.head import load_head
 from facerig.registry import Registry
-from facerig.runtime.server import EndpointsConfig, ServeConfig, Server
+from facerig.runtime.config import EndpointsConfig, ServeConfig
+from facerig.runtime.server import Server
 from helpers import list_sink
 
 pytestmark = pytest.mark.gl
@@ -92,7 +93,7 @@ def test_run_renders_every_frame_in_order_at_either_depth(synthetic_head, tmp_pa
 
 def test_bad_decode_and_pipeline_settings_name_the_key(tmp_path):
     from facerig.errors import ConfigError
-    from facerig.runtime.server import load_serve_config
+    from facerig.runtime.config import load_serve_config
 
     for text, key in (("pipeline_depth = 3", "pipeline_depth"), ('[decode]\ncache = "lru"', "decode.cache"),
                       ('[blend]\ntexture = "smear"', "blend.texture"), ("[render]\ngl_threads = -1", "gl_threads")):

@@ -130,8 +130,7 @@ def test_dataset_from_the_virtual_capture_trains_vaes_into_the_head(tmp_path):
     pytest.importorskip("skimage", reason="building the demo head needs scikit-image (the astronaut photo)")
     from facerig.capture.dataset import Manifest, load_region_frames
     from facerig.demo.neural import train_demo_vae
-    from facerig.registry import Registry
-    from facerig.runtime.server import load_region_models
+    from facerig.registry import Registry, load_region_models
 
     head_dir, ds = tmp_path / "head", tmp_path / "ds"
     assert build.main(["--out", str(head_dir), "--size", "96", "--grid", "3", "--dataset", str(ds),
@@ -151,8 +150,7 @@ def test_dataset_from_the_virtual_capture_trains_vaes_into_the_head(tmp_path):
 
 
 def test_committed_demo_head_loads_and_decodes():
-    from facerig.registry import Registry
-    from facerig.runtime.server import load_region_models
+    from facerig.registry import Registry, load_region_models
 
     head = load_head(demo_head_path())
     assert [r.name for r in head.regions] == ["eyes", "mouth"]

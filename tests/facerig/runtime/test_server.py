@@ -7,7 +7,8 @@ from facerig.control.state import ControlEvent, SmoothingConfig
 from facerig.errors import FacerigError
 from facerig.head import load_head
 from facerig.registry import Registry
-from facerig.runtime.server import EndpointsConfig, ServeConfig, Server
+from facerig.runtime.config import EndpointsConfig, ServeConfig
+from facerig.runtime.server import Server
 from helpers import list_sink
 
 pytestmark = pytest.mark.gl

@@ -1,0 +1,115 @@
+"""``facerig serve`` settings: one frozen dataclass per table of the serve config (configs/serve.toml).
+
+Loaded from TOML by :func:`facerig.config.from_table`, which names the file and key at fault.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from facerig.compose.compositor import BlendOptions
+from facerig.compose.pipeline import DecodeOptions
+from facerig.config import from_table, read_toml
+from facerig.control.state import SmoothingConfig
+from facerig.registry import CONTROLLERS, SINKS
+
+#: Endpoint flags of ``facerig serve`` -> (plugin group, plugin name).  Transports that are not built
+#: yet have no plugin; a value other than "none" for them is refused with one line.
+ENDPOINTS: dict[str, tuple[str, str | None]] = {
+    "osc": (CONTROLLERS, "osc"),
+    "vmc": (CONTROLLERS, None),
+    "zmq_in": (CONTROLLERS, "zmq_sub"),
+    "zmq_pull": (CONTROLLERS, "zmq_pull"),
+    "zmq_out": (SINKS, "zmq"),
+    "web": (SINKS, None),
+    "midi": (CONTROLLERS, None),
+}
+
+
+@dataclass(frozen=True)
+class EndpointsConfig:
+    """SPEC §4 defaults; "none" disables one.  VMC, web and MIDI arrive with later versions."""
+
+    osc: str = "127.0.0.1:9000"
+    vmc: str = "none"
+    zmq_in: str = "tcp://127.0.0.1:5557"
+    zmq_pull: str = "tcp://127.0.0.1:5558"
+    zmq_out: str = "tcp://127.0.0.1:5556"
+    web: str = "none"
+    midi: str = "none"
+
+
+@dataclass(frozen=True)
+class PluginInstance:
+    """An extra controller or sink from any installed distribution."""
+
+    plugin: str
+    endpoint: str
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class OSCOptions:
+    bundle_timetags: bool = False  # apply bundles at their time tag instead of immediately
+
+
+@dataclass(frozen=True)
+class SinkOptions:
+    queue_size: int = 2  # frames queued in front of each sink (drop oldest beyond)
+    sndhwm: int = 2  # ZeroMQ PUB high-water mark, in messages per subscriber
+    topology_every_s: float = 2.0
+
+    def validate(self) -> None:
+        if self.queue_size < 1:
+            raise ValueError("queue_size: must be at least 1")
+        if self.sndhwm < 1:
+            raise ValueError("sndhwm: must be at least 1")
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    samples: int = 4  # MSAA samples (0 or 1 turns it off)
+    background: tuple[float, float, float] = (0.08, 0.08, 0.09)
+    gl_threads: int = 0  # llvmpipe's rasteriser threads (LP_NUM_THREADS); 0 = Mesa's default (all cores)
+
+    def validate(self) -> None:
+        if self.gl_threads < 0:
+            raise ValueError("gl_threads: must be >= 0")
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """``facerig serve`` settings (configs/serve.toml documents every key)."""
+
+    head: str = ""  # head folder; empty = the built-in demo head
+    fps: float = 30.0
+    width: int = 512
+    height: int = 512
+    status_interval_s: float = 1.0
+    endpoints: EndpointsConfig = field(default_factory=EndpointsConfig)
+    smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
+    osc: OSCOptions = field(default_factory=OSCOptions)
+    sinks: SinkOptions = field(default_factory=SinkOptions)
+    render: RenderOptions = field(default_factory=RenderOptions)
+    blend: BlendOptions = field(default_factory=BlendOptions)
+    decode: DecodeOptions = field(default_factory=DecodeOptions)
+    pipeline_depth: int = 2  # 1: each frame start to finish; 2: prepare frame n+1 while frame n renders
+    controllers: tuple[PluginInstance, ...] = ()
+    outputs: tuple[PluginInstance, ...] = ()
+
+    def validate(self) -> None:
+        if not 0 < self.fps <= 1000:
+            raise ValueError("fps: must be in (0, 1000]")
+        for name in ("width", "height"):
+            if not 16 <= getattr(self, name) <= 8192:
+                raise ValueError(f"{name}: must be between 16 and 8192")
+        if self.status_interval_s <= 0:
+            raise ValueError("status_interval_s: must be positive")
+        if self.pipeline_depth not in (1, 2):
+            raise ValueError("pipeline_depth: must be 1 or 2")
+
+
+def load_serve_config(path: str | Path) -> ServeConfig:
+    return from_table(ServeConfig, read_toml(Path(path)), str(path))
