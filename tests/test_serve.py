@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from facerig.geom.projection import look_at, perspective
 from facerig.head import demo_head_path, load_head
-from facerig.render.renderer import look_at, perspective
 from facerig.tools.send import send
 from facerig.tools.tap import tap
 from helpers import free_port

@@ -116,7 +116,7 @@ def pinhole_from_spec(spec, width: int, height: int) -> PinholeCamera:
     The renderer looks down -z with y up (OpenGL); OpenCV looks down +z with y down, hence the flip of y
     and z after the look-at.  Both put pixel j's centre at j + 0.5, so the intrinsics follow directly.
     """
-    from facerig.render.renderer import look_at
+    from facerig.geom.projection import look_at
 
     view = look_at(np.array(spec.position, float), np.array(spec.target, float), np.array(spec.up, float))
     w2c = np.diag([1.0, -1.0, -1.0, 1.0]) @ view

@@ -38,36 +38,8 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from facerig.capture.camera import Pose, axis_angle, rodrigues
-from facerig.geom.laplacian import (  # noqa: F401
-    MIN_COTANGENT_WEIGHT,
-    _edges,
-    _row_normalise,
-    cotangent_laplacian,
-    uniform_laplacian,
-)
-
-# ---------------------------------------------------------------------------------------------------
-# Laplacians and normals
-# ---------------------------------------------------------------------------------------------------
-
-# MIN_COTANGENT_WEIGHT, uniform_laplacian and cotangent_laplacian live in facerig.geom.laplacian (the runtime's
-# geometry blender needs them and must not import the capture pipeline); they are re-exported above.
-
-
-def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """(V, 3) unit vertex normals: the area-weighted mean of the adjacent triangles' normals.
-
-    Area weighting is what summing unnormalised cross products gives for free, and it keeps slivers
-    from dominating.  Vertices without a (non-degenerate) triangle get a zero normal.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    t = np.asarray(triangles, dtype=np.int64)
-    face = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    acc = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(acc, t[:, k], face)
-    norm = np.linalg.norm(acc, axis=1, keepdims=True)
-    return np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
+from facerig.geom.laplacian import cotangent_laplacian
+from facerig.geom.mesh import vertex_normals
 
 
 def sample_surface(

@@ -191,8 +191,9 @@ def prepare(
     progress: bool = True,
 ) -> dict:
     """Run (or resume) the capture pipeline; returns the report written to ``out/report.json``."""
-    from facerig.capture.geometry import EXPRESSION_WEIGHTS, DeformationModel, register, vertex_normals
+    from facerig.capture.geometry import EXPRESSION_WEIGHTS, DeformationModel, register
     from facerig.capture.tracking import FaceTracker
+    from facerig.geom.mesh import vertex_normals
 
     started = time.time()
     rig = None

@@ -1,7 +1,6 @@
 """``facerig bench [--json FILE] [--device cpu|cuda] [--head DIR] ...`` (SPEC §1, §7).
 
-Wiring (facerig/cli.py): ``bench_cli.add_parser(sub)`` and ``COMMANDS["bench"]``.  The work is in
-:mod:`facerig.runtime.bench`; this module only parses flags and prints.
+The work is in :mod:`facerig.runtime.bench`; this module only parses flags and prints.
 """
 
 from __future__ import annotations

@@ -1,7 +1,6 @@
 """``facerig eval HEAD DATASET --json FILE [--figures DIR] [--compare HEAD2 ...]`` (SPEC §1, §6).
 
-Wiring (facerig/cli.py): ``eval_cli.add_parser(sub)`` in ``build_parser`` and
-``COMMANDS["eval"] = eval_cli.run``.  Errors are :class:`~facerig.errors.FacerigError` (one line).
+The work is in :mod:`facerig.models.evaluation`.  Errors are :class:`~facerig.errors.FacerigError` (one line).
 
 ``--json FILE`` gets HEAD's results in the shape of SPEC §1.  Each ``--compare`` head is evaluated on
 the same dataset: its results go to ``FILE`` with ``.compareK`` before the suffix (K = 1, 2, ...), its

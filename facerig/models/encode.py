@@ -22,13 +22,11 @@ Output by extension: ``.jsonl`` / ``.ndjson`` / ``.json`` JSON Lines, one object
 ``t,eyes.0,eyes.1,mouth.0,mouth.1,tracked`` (one ``REGION.k`` column per latent axis; ``tracked`` 1/0
 last).  The file is written atomically.
 
-Wiring (facerig/cli.py): ``encode.add_parser(sub)`` in ``build_parser`` and
-``COMMANDS["encode"] = encode.run``.
+The command around it is :mod:`facerig.cli.encode`.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -38,7 +36,6 @@ from typing import Any
 
 import numpy as np
 
-from facerig.cli.argtypes import positive_int
 from facerig.errors import FacerigError
 
 log = logging.getLogger(__name__)
@@ -190,39 +187,3 @@ def _write_track(path: Path, rows: list[dict[str, Any]], regions: list[str], fmt
         os.replace(tmp, path)
     except OSError as exc:
         raise FacerigError(f"--out: cannot write {path} ({exc.strerror or exc})") from None
-
-
-# -- the CLI ---------------------------------------------------------------------------------------------
-def _fov(value: str) -> float:
-    try:
-        x = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected degrees, got {value!r}") from None
-    if not 1.0 <= x <= 170.0:
-        raise argparse.ArgumentTypeError(f"expected 1..170 degrees, got {value!r}")
-    return x
-
-
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(
-        "encode", help="encode a captured video into a parameter track (latents per frame)",
-        description="Track the face in VIDEO with HEAD's mesh and deformation basis, unwrap each region's "
-                    "texture patch, and encode patch and vertices with the region's model. Writes one "
-                    "control object per frame: JSON Lines (.jsonl) {\"t\", REGION: [...], \"tracked\"} or CSV "
-                    "(.csv) t,REGION.0,...,tracked. Untracked frames repeat the previous latents and are marked "
-                    "tracked false.")
-    p.add_argument("head", type=Path, metavar="HEAD", help="head folder with trained region models")
-    p.add_argument("video", type=Path, metavar="VIDEO", help="video file of the head's performer")
-    p.add_argument("--out", required=True, type=Path, metavar="FILE", help="track file (.jsonl or .csv)")
-    p.add_argument("--fov", type=_fov, default=DEFAULT_FOV_Y_DEG, metavar="DEG",
-                   help=f"assumed vertical field of view of the camera (default {DEFAULT_FOV_Y_DEG:g}, as prepare)")
-    p.add_argument("--max-frames", type=positive_int, help="encode at most N frames")
-    return p
-
-
-def run(args: argparse.Namespace, registry=None) -> int:
-    track_format(args.out)  # refuse a bad extension before any work
-    summary = encode_video(args.head, args.video, args.out, registry=registry, fov_y_deg=args.fov,
-                           max_frames=args.max_frames, progress=True)
-    print(f"{summary['frames']} frames ({summary['tracked']} tracked) -> {summary['out']}")
-    return 0

@@ -7,10 +7,10 @@ in stream order without a flip copy.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from facerig.geom.mesh import vertex_normals
+from facerig.geom.projection import look_at, perspective
 from facerig.head import CameraSpec
 from facerig.render.gl import create_context, renderer_name
 
@@ -50,39 +50,6 @@ void main() {
     f_color = vec4(c, 1.0);
 }
 """
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    f = target - eye
-    f = f / np.linalg.norm(f)
-    s = np.cross(f, up)
-    s = s / np.linalg.norm(s)
-    u = np.cross(s, f)
-    m = np.eye(4)
-    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
-    m[:3, 3] = -m[:3, :3] @ eye
-    return m
-
-
-def perspective(fov_y_deg: float, aspect: float, near: float, far: float) -> np.ndarray:
-    f = 1.0 / math.tan(math.radians(fov_y_deg) / 2.0)
-    m = np.zeros((4, 4))
-    m[0, 0], m[1, 1] = f / aspect, f
-    m[2, 2] = (far + near) / (near - far)
-    m[2, 3] = 2 * far * near / (near - far)
-    m[3, 2] = -1.0
-    return m
-
-
-def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals."""
-    v = vertices.astype(np.float32, copy=False)
-    fn = np.cross(v[triangles[:, 1]] - v[triangles[:, 0]], v[triangles[:, 2]] - v[triangles[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, triangles[:, k], fn)
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    return n
 
 
 class Renderer:
@@ -176,7 +143,7 @@ class Renderer:
         if self.texture is None:
             raise RuntimeError("set_texture() must be called before render()")
         v = np.asarray(vertices, dtype=np.float32)
-        interleaved = np.concatenate([v, vertex_normals(v, self.triangles)], axis=1)
+        interleaved = np.concatenate([v, vertex_normals(v, self.triangles, np.float32)], axis=1)
         self.vbo.write(np.ascontiguousarray(interleaved, dtype=np.float32).tobytes())
         self.fbo.use()
         self.fbo.clear(*self.background, 1.0)

@@ -21,15 +21,14 @@ from facerig.capture.geometry import (
     RegistrationWeights,
     _Params,
     _Problem,
-    cotangent_laplacian,
     register,
     register_expression,
     sample_surface,
     similarity_from_points,
-    uniform_laplacian,
-    vertex_normals,
 )
 from facerig.capture.template import Template
+from facerig.geom.laplacian import cotangent_laplacian, uniform_laplacian
+from facerig.geom.mesh import vertex_normals
 
 POINT_NOISE_MM = 0.1
 LANDMARK_NOISE_MM = 0.3

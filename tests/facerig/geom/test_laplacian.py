@@ -1,23 +1,12 @@
-"""facerig.geom.laplacian: the Laplacians moved out of the capture pipeline, and mesh distances.
-
-The Laplacians' own properties are tested in tests/facerig/capture/test_geometry.py (through the old
-import path, which must keep working); here: that both paths give the same objects, and the distances.
-"""
+"""facerig.geom.laplacian: mesh distances (the Laplacians' own properties are tested with the registration
+that uses them, in tests/facerig/capture/test_geometry.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-import facerig.capture.geometry as geometry
 import facerig.geom.laplacian as laplacian
-
-
-@pytest.mark.parametrize("name", ["MIN_COTANGENT_WEIGHT", "_edges", "_row_normalise", "cotangent_laplacian",
-                                  "uniform_laplacian"])
-def test_the_capture_pipeline_reexports_the_core_laplacians(name):
-    assert getattr(geometry, name) is getattr(laplacian, name)
-    assert laplacian.edges is laplacian._edges
 
 
 def _strip(n: int = 6) -> tuple[np.ndarray, np.ndarray]:

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from facerig.cli import encode as encode_cli
 from facerig.errors import FacerigError
 from facerig.head import demo_head_path
 from facerig.models import encode
@@ -79,11 +80,11 @@ def test_csv_track_has_the_spec_header(tmp_path):
 def test_cli_refuses_bad_output_and_missing_video(tmp_path):
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")
-    encode.add_parser(sub)
+    encode_cli.add_parser(sub)
     args = parser.parse_args(["encode", str(demo_head_path()), str(tmp_path / "v.mp4"), "--out", str(tmp_path / "t.txt")])
     with pytest.raises(FacerigError, match="unknown track format"):
-        encode.run(args)
+        encode_cli.run(args)
     pytest.importorskip("av")
     args = parser.parse_args(["encode", str(demo_head_path()), str(tmp_path / "v.mp4"), "--out", str(tmp_path / "t.jsonl")])
     with pytest.raises(FacerigError, match="no such video"):
-        encode.run(args)
+        encode_cli.run(args)

@@ -2,8 +2,9 @@
 
 import numpy as np
 
+from facerig.geom.projection import look_at, perspective
 from facerig.head import CameraSpec, load_head
-from facerig.render.renderer import Renderer, look_at, perspective
+from facerig.render.renderer import Renderer
 
 
 def test_matrices_project_the_target_to_the_centre():

@@ -1,0 +1,94 @@
+"""``facerig serve``: load a head, start controllers and sinks, render at a fixed rate (SPEC §1, §4)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+from pathlib import Path
+
+from facerig.cli.argtypes import positive_float, positive_int, size
+from facerig.errors import FacerigError
+
+log = logging.getLogger("facerig")
+
+#: Endpoint flags (SPEC §1): each overrides the config's ``[endpoints]`` key of the same name.
+ENDPOINT_FLAGS = {
+    "osc": "OSC in over UDP and TCP, HOST:PORT (default 127.0.0.1:9000)",
+    "vmc": "VMC / ARKit blendshapes in, HOST:PORT (not built in this version: only 'none')",
+    "zmq_in": "ZeroMQ control SUB endpoint (default tcp://127.0.0.1:5557)",
+    "zmq_pull": "ZeroMQ control PULL endpoint (default tcp://127.0.0.1:5558)",
+    "zmq_out": "ZeroMQ PUB endpoint for frames and meshes (default tcp://127.0.0.1:5556)",
+    "web": "web control page, HOST:PORT (not built in this version: only 'none')",
+    "midi": "MIDI input NAME|virtual|none (not built in this version: only 'none')",
+}
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    s = subparsers.add_parser(
+        "serve", help="serve a head: controllers in, frames and meshes out",
+        description="Load a head and its region plugins, start the controllers and sinks, and render at a fixed "
+                    "rate. With no arguments it serves the built-in demo head. Ctrl-C or SIGTERM shuts down "
+                    "cleanly.")
+    s.add_argument("--config", type=Path, help="serve config TOML (see configs/serve.toml)")
+    s.add_argument("--head", type=Path, help="head folder (default: the built-in demo head)")
+    s.add_argument("--frames", type=positive_int, help="render N frames, then shut down (exit 0)")
+    s.add_argument("--fps", type=positive_float, help="frame rate (default 30)")
+    s.add_argument("--size", type=size, help="output WIDTHxHEIGHT (default 512x512)")
+    for key, text in ENDPOINT_FLAGS.items():
+        s.add_argument("--" + key.replace("_", "-"), dest=key, metavar="ENDPOINT", help=text + "; 'none' disables")
+    return s
+
+
+def serve_config(args: argparse.Namespace):
+    """The config file's settings (or the defaults) with the command line's flags applied on top."""
+    from facerig.runtime.config import ENDPOINTS, ServeConfig, load_serve_config
+
+    cfg = load_serve_config(args.config) if args.config else ServeConfig()
+    endpoints = cfg.endpoints
+    for key in ENDPOINT_FLAGS:
+        value = getattr(args, key)
+        if value is not None:
+            endpoints = dataclasses.replace(endpoints, **{key: value})
+    for key, (_, plugin) in ENDPOINTS.items():
+        value = getattr(endpoints, key)
+        if plugin is None and value != "none":
+            flag = "--" + key.replace("_", "-")
+            raise FacerigError(f"{flag} {value}: this transport is not built in this version of facerig; "
+                               f"use {flag} none")
+    changes = {"endpoints": endpoints}
+    if args.fps is not None:
+        changes["fps"] = args.fps
+    if args.size is not None:
+        changes["width"], changes["height"] = args.size
+    if args.head is not None:
+        changes["head"] = str(args.head)
+    return dataclasses.replace(cfg, **changes)
+
+
+def run(args: argparse.Namespace) -> int:
+    from facerig.head import demo_head_path, load_head
+    from facerig.registry import Registry
+    from facerig.runtime.server import Server
+
+    cfg = serve_config(args)
+    head = load_head(cfg.head or demo_head_path())
+    server = Server(cfg, head, Registry())
+
+    def _stop(signum, _frame):
+        log.info("%s: shutting down", signal.Signals(signum).name)
+        server.stop_event.set()
+
+    old = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        server.start()
+        log.info("serving head %r (%s) at %dx%d, %g fps; GL: %s", head.spec.name, head.root, cfg.width,
+                 cfg.height, cfg.fps, server.renderer.gl_renderer)
+        n = server.run(args.frames)
+        log.info("rendered %d frames; %s", n, server.status_line())
+    finally:
+        server.close()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    return 0
