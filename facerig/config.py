@@ -10,6 +10,7 @@ import dataclasses
 import math
 import types
 import typing
+from importlib import resources
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -119,6 +120,17 @@ def _build(cls: type[T], table: dict[str, Any], source: str, key: str) -> T:
 def from_table(cls: type[T], table: dict[str, Any], source: str, key: str = "") -> T:
     """Build ``cls`` from a parsed TOML table; errors read ``SOURCE: table.key: what is wrong``."""
     return _build(cls, table, str(source), key)
+
+
+def default_config(name: str) -> Path:
+    """The default config ``name`` (e.g. ``"regions.toml"``) that ships with facerig.
+
+    The repository keeps the defaults in its top-level ``configs/``, where users read them; the package
+    reaches them as ``facerig/configs`` (a link to that folder in a checkout, package data in a wheel).
+    Looking them up through importlib.resources rather than by walking up from a module's file is what
+    makes the same code work in an editable install and in a wheel with no checkout anywhere.
+    """
+    return Path(str(resources.files("facerig") / "configs" / name))
 
 
 def read_toml(path: Path) -> dict[str, Any]:

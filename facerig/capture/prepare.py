@@ -31,13 +31,13 @@ from facerig.capture.camera import PinholeCamera
 from facerig.capture.template import SEMANTIC_LANDMARKS, Template
 from facerig.capture.texture import TextureAccumulator, UVMap, depth_buffer, unwrap
 from facerig.capture.video import ClipInfo, frames, probe
-from facerig.config import from_table, read_toml
+from facerig.config import default_config, from_table, read_toml
 from facerig.errors import FacerigError
 from facerig.head import CameraSpec, HeadSpec, MeshSpec, TextureSpec, save_head, vertices_in_roi
 
 log = logging.getLogger(__name__)
 
-DEFAULT_REGIONS = Path(__file__).resolve().parents[2] / "configs" / "regions.toml"
+DEFAULT_REGIONS = default_config("regions.toml")
 
 
 @dataclass(frozen=True)
