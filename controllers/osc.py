@@ -24,9 +24,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from facerig.control.source import Controller, ControllerContext, parse_host_port
-from facerig.control.state import ControlEvent
-from facerig.errors import FacerigError
+from facerig import ControlEvent, Controller, ControllerContext, FacerigError
+from facerig.control.source import parse_host_port
 from facerig.wire import control as wire_control
 from facerig.wire import osc as wire
 

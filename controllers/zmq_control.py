@@ -11,9 +11,7 @@ import logging
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
-from facerig.control.source import Controller, ControllerContext
-from facerig.control.state import ControlEvent
-from facerig.errors import FacerigError
+from facerig import ControlEvent, Controller, ControllerContext, FacerigError
 from facerig.wire import control as wire
 
 log = logging.getLogger(__name__)

@@ -1,7 +1,62 @@
 """facerig: a headless animation server for a hybrid photoreal face (Paier, Hilsmann & Eisert 2020).
 
 The flow is one direction: controllers -> control state -> region models -> compositor -> renderer
--> sinks.  Each stage lives in its own module with a small typed interface; the runtime owns the clock.
+-> sinks; each stage is one subpackage (docs/architecture.md).
+
+What plugin authors import is re-exported here, so it has one stable path whatever the package's
+inside looks like::
+
+    from facerig import RegionModel          # facerig.regions entry points
+    from facerig import Controller, ControlEvent, ControllerContext   # facerig.controllers
+    from facerig import Sink, Frame, Topology                         # facerig.sinks
+
+The names are resolved on first use, so ``import facerig`` stays light (no numpy until asked for).
 """
 
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
 __version__ = "0.1.0"
+
+#: public name -> module that defines it
+_PUBLIC = {
+    "RegionModel": "facerig.region_model",
+    "check_training_data": "facerig.region_model",
+    "check_rotation": "facerig.region_model",
+    "Controller": "facerig.control.source",
+    "ControllerContext": "facerig.control.source",
+    "ControlTarget": "facerig.control.source",
+    "ControlEvent": "facerig.control.state",
+    "Sink": "facerig.sinks.base",
+    "Frame": "facerig.sinks.base",
+    "Topology": "facerig.sinks.base",
+    "FacerigError": "facerig.errors",
+    "PluginError": "facerig.errors",
+}
+
+__all__ = [  # the same names as _PUBLIC (a test checks), spelled out for linters and type checkers
+    "__version__", "RegionModel", "check_training_data", "check_rotation", "Controller", "ControllerContext",
+    "ControlTarget", "ControlEvent", "Sink", "Frame", "Topology", "FacerigError", "PluginError",
+]
+
+if TYPE_CHECKING:
+    from facerig.control.source import Controller, ControllerContext, ControlTarget
+    from facerig.control.state import ControlEvent
+    from facerig.errors import FacerigError, PluginError
+    from facerig.region_model import RegionModel, check_rotation, check_training_data
+    from facerig.sinks.base import Frame, Sink, Topology
+
+
+def __getattr__(name: str) -> Any:
+    module = _PUBLIC.get(name)
+    if module is None:
+        raise AttributeError(f"module 'facerig' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # resolved once
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -118,8 +118,9 @@ def build_demo_head(out: Path, size: int = 512, grid: int = 9, progress: bool = 
     """
     from tqdm import tqdm
 
-    from facerig_plugins.pca import PCARegionModel
+    from facerig.registry import REGIONS, Registry
 
+    PCARegionModel = Registry().get(REGIONS, "pca")  # through its entry point, like any plugin
     if size < 64 or grid < 2:
         raise ValueError("size must be at least 64 and grid at least 2")
     out = Path(out)

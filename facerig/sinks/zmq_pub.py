@@ -10,8 +10,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from facerig.errors import FacerigError
-from facerig.sinks.base import Frame, Sink
+from facerig import FacerigError, Frame, Sink
 from facerig.wire import stream
 
 
