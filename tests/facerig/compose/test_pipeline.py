@@ -1,11 +1,12 @@
-"""The frame pipeline: grids swap in for exact decodes, are cached on disk, and depth 2 keeps order."""
+"""The frame pipeline: grids swap in for exact decodes (within their interpolation error), are cached on
+disk, and depth 2 keeps order."""
 
 import dataclasses
 
 import numpy as np
 import pytest
 
-from facerig.compose.pipeline import DecodeOptions, ExactSource, GridSource
+from facerig.compose.pipeline import DecodeOptions, ExactSource
 from facerig.control.state import ControlEvent, SmoothingConfig
 from facerig.head import load_head
 from facerig.registry import Registry
@@ -30,22 +31,69 @@ def _frame_at(server, z):
     return server.render_once()
 
 
-def test_grid_swaps_in_and_renders_what_the_exact_decode_renders(synthetic_head, tmp_path):
-    exact = _server(synthetic_head, tmp_path, cache="none")
-    grid = _server(synthetic_head, tmp_path)
-    exact.start()
-    grid.start(wait_for_grids=True)
+def _nonlinear_head(synthetic_head, root):
+    """The synthetic head with its mouth decoded by a GPLVM fitted on a soft dark disc that moves with one
+    factor and grows with the other: a decode that is not bilinear in z, so a latent grid cannot be exact
+    between its points (a PCA decode is affine, which bilinear interpolation reproduces exactly)."""
+    import shutil
+
+    from facerig_plugins.gplvm import GPLVMRegionModel
+
+    shutil.copytree(synthetic_head, root)
+    head = load_head(root)
+    x, y, w, h = head.region("mouth").roi
+    base = head.texture[y : y + h, x : x + w].astype(np.float32) / 255
+    rows, cols = np.mgrid[0:h, 0:w]
+    idx = head.region_vertices["mouth"]
+    patches, verts = [], []
+    for a in np.linspace(-1, 1, 6):
+        for b in np.linspace(-1, 1, 6):
+            d = np.hypot(cols - w * (0.5 + 0.3 * a), rows - h * 0.5)
+            disc = 1 / (1 + np.exp((d - h * (0.25 + 0.1 * b)) / 1.5))
+            patches.append(base * (1 - 0.8 * disc[..., None]))
+            v = head.vertices[idx].copy()
+            v[:, 1] -= 4.0 * np.sin(2 * a)
+            v[:, 0] += 2.0 * b
+            verts.append(v)
+    model = GPLVMRegionModel.fit(np.stack(patches).astype(np.float32), np.stack(verts), latent_dim=2)
+    shutil.rmtree(root / "regions" / "mouth")
+    model.save(root / "regions" / "mouth")
+    toml = (root / "head.toml").read_text()
+    (root / "head.toml").write_text(toml.replace('plugin = "pca"\npath = "regions/mouth"',
+                                                 'plugin = "gplvm"\npath = "regions/mouth"'))
+    assert load_head(root).region("mouth").plugin == "gplvm"
+    return root
+
+
+def _frames(head_dir, tmp_path, points, **kw):
+    """Frames at each latent of ``points`` (mouth) from one server, then closed: one GL context at a
+    time, since servers alive side by side in one thread share whichever context is current."""
+    server = _server(head_dir, tmp_path, **kw)
+    server.start(wait_for_grids=True)
     try:
-        assert all(isinstance(s, ExactSource) for s in exact.preparer.sources.values())
-        assert all(isinstance(s, GridSource) for s in grid.preparer.sources.values())
-        a = _frame_at(exact, (1.3, -0.7)).pixels.astype(int)
-        b = _frame_at(grid, (1.3, -0.7)).pixels.astype(int)
-        assert np.abs(a - b).mean() < 1.0  # interpolation + uint8 storage: under a grey level on average
-        grid.run(frames=1)
-        assert grid.status()["decode"] == {"eyes": "grid", "mouth": "grid"}
+        pixels = [_frame_at(server, z).pixels.astype(float) for z in points]
+        server.run(frames=1)
+        return pixels, server.status()["decode"]
     finally:
-        exact.close()
-        grid.close()
+        server.close()
+
+
+def test_grid_renders_what_the_exact_decode_renders_within_its_interpolation_error(synthetic_head, tmp_path):
+    head = _nonlinear_head(synthetic_head, tmp_path / "head")
+    node, mid = (1.0, -1.0), (1.375, -0.625)  # mid: inside a cell of both grids, away from their points
+    (exact_node, exact_mid), kinds = _frames(head, tmp_path, (node, mid), cache="none")
+    assert kinds == {"eyes": "exact", "mouth": "exact"}
+    (coarse_node, coarse_mid), kinds = _frames(head, tmp_path, (node, mid), cells=9)  # points at every integer
+    assert kinds == {"eyes": "grid", "mouth": "grid"}
+    (fine_mid,), _ = _frames(head, tmp_path, (mid,), cells=33)  # and at every quarter
+
+    def err(a, b):
+        return float(np.abs(a - b).mean())
+
+    assert err(coarse_node, exact_node) < 0.05  # on a grid point: exact up to uint8 storage
+    assert err(coarse_mid, exact_mid) > 0.05  # the decode is not bilinear: the grid is not exact between points
+    assert err(coarse_mid, exact_mid) < 0.8 * err(exact_node, exact_mid)  # better than the nearest grid point
+    assert err(fine_mid, exact_mid) < err(coarse_mid, exact_mid) / 4  # error falls with the spacing squared
 
 
 def test_grid_is_read_back_from_the_disk_cache(synthetic_head, tmp_path):
