@@ -1,6 +1,5 @@
 """The runtime in-process on the synthetic head: decode only what moved, echo control seq/t, sinks fed."""
 
-import numpy as np
 import pytest
 
 from facerig.control.state import ControlEvent, SmoothingConfig
@@ -78,4 +77,5 @@ def test_a_model_that_does_not_fit_its_roi_is_refused(synthetic_head, tmp_path):
     (d / "head.toml").write_text(text.replace("roi = [24, 30, 80, 22]", "roi = [24, 30, 80, 20]"))
     with pytest.raises(FacerigError, match="region 'eyes': model patch 80x22 does not match roi 80x20"):
         Server(ServeConfig(endpoints=OFF), load_head(d), Registry())
-    assert np.all(load_head(d).texture >= 0)
+    fits = Server(ServeConfig(endpoints=OFF), load_head(synthetic_head), Registry())  # the unedited roi: accepted
+    assert tuple(fits.models["eyes"].patch_shape) == (22, 80)
