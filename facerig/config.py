@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 import types
 import typing
 from importlib import resources
 from pathlib import Path
 from typing import Any, TypeVar
-
-import tomllib
 
 from facerig.errors import ConfigError
 

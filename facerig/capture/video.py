@@ -5,9 +5,11 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 
+from facerig.capture.facemesh import missing_dependency
 from facerig.errors import FacerigError
 
 
@@ -20,10 +22,18 @@ class ClipInfo:
     frames: int  # as the container says; 0 when unknown
 
 
+def require_av() -> ModuleType:
+    """The ``av`` module (PyAV), or a one-line error that says what to install (``facerig[capture]``)."""
+    try:
+        import av
+    except ImportError as exc:
+        raise missing_dependency("video files (PyAV)", exc) from None
+    return av
+
+
 def probe(path: str | Path) -> ClipInfo:
     """Size, rate and frame count of a clip; FacerigError naming the file when it is not a readable video."""
-    import av
-
+    av = require_av()
     path = Path(path)
     if not path.is_file():
         raise FacerigError(f"{path}: no such video file")
@@ -40,8 +50,7 @@ def probe(path: str | Path) -> ClipInfo:
 
 def frames(path: str | Path) -> Iterator[np.ndarray]:
     """(H, W, 3) uint8 RGB frames in order.  A decode error mid-clip ends the clip with a FacerigError."""
-    import av
-
+    av = require_av()
     path = Path(path)
     try:
         with av.open(str(path)) as container:
