@@ -143,6 +143,8 @@ def grid_for(model: RegionModel, model_dir: Path | None, compositor: Compositor,
             bar.n = done
             bar.refresh()
         if cancelled is not None and cancelled():
+            log.info("region %s: latent grid build cancelled after %d of %d latents (shutting down; nothing "
+                     "cached)", name, done, total)
             raise GridCancelled(name)
 
     try:

@@ -6,9 +6,11 @@ import math
 import random
 import socket
 import struct
+import threading
 import time
 
 import pytest
+from waiting import returns, wait_for
 
 from facerig.control.source import ControllerContext
 from facerig.control.state import ControlState, SmoothingConfig
@@ -36,15 +38,6 @@ def feed(ctrl, data, now=None):
     replies = []
     ctrl.handle_packet(data, replies.append, now=now)
     return [osc.decode_packet(r)[0] for r in replies]
-
-
-def wait_for(pred, timeout=2.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 # -- routing from bytes (no sockets) ------------------------------------------------------------------
@@ -194,14 +187,27 @@ def test_bundle_time_tags_are_ignored_by_default():
     assert state.snapshot().targets["eyes"] == (2.0, 0.0)
 
 
-def test_bundle_time_tags_schedule_without_blocking():
+def test_bundle_time_tags_schedule_without_blocking(monkeypatch):
+    """A future bundle is handed to the state's schedule; the receive path never sleeps or waits for it."""
     now = [1_000_000.0]
     state = make_state(clock=lambda: now[0])
     ctrl, _ = make(state, bundle_timetags=True)
-    t0 = time.monotonic()
-    feed(ctrl, osc.encode_bundle([msg("/facerig/eyes/xy", 1.0, 1.0)], at=now[0] + 5.0), now=now[0])
-    feed(ctrl, osc.encode_bundle([msg("/facerig/mouth/x", 2.0)]), now=now[0])  # immediate
-    assert time.monotonic() - t0 < 0.5
+
+    me = threading.get_ident()
+
+    def refuse_here(original):
+        def wait(*args, **kwargs):
+            if threading.get_ident() == me:
+                raise AssertionError("the OSC receive path waited instead of scheduling the bundle")
+            return original(*args, **kwargs)
+        return wait
+
+    with monkeypatch.context() as m:  # every way this thread could wait for the time tag
+        m.setattr(time, "sleep", refuse_here(time.sleep))
+        for cls, name in ((threading.Event, "wait"), (threading.Condition, "wait"), (threading.Condition, "wait_for")):
+            m.setattr(cls, name, refuse_here(getattr(cls, name)))
+        feed(ctrl, osc.encode_bundle([msg("/facerig/eyes/xy", 1.0, 1.0)], at=now[0] + 5.0), now=now[0])
+        feed(ctrl, osc.encode_bundle([msg("/facerig/mouth/x", 2.0)]), now=now[0])  # immediate
     assert state.snapshot().targets == {"eyes": (0.0, 0.0), "mouth": (2.0, 0.0)}
     now[0] += 5.0
     assert state.snapshot().targets == {"eyes": (1.0, 1.0), "mouth": (2.0, 0.0)}
@@ -374,16 +380,23 @@ def test_tcp_connections_are_bounded():
         ctrl.stop()
 
 
-def test_stop_is_prompt_even_with_a_client_connected():
+def test_stop_wakes_every_loop_even_with_a_client_connected(monkeypatch):
+    """stop() ends the UDP loop, the accept loop and an idle client's connection by waking them (an
+    empty datagram, a connection to itself, a socket shutdown), not by their socket timeouts: with
+    those set to an hour, only the wake-ups can end the threads before the hang guard."""
+    monkeypatch.setattr("facerig_controllers.osc.POLL_S", 3600.0)
     ctrl, _ = make()
     ctrl.start()
     s = socket.create_connection(ctrl.address, timeout=2)
-    assert wait_for(lambda: ctrl.stats().get("tcp_connections") == 1)
-    t0 = time.monotonic()
-    ctrl.stop()
-    assert time.monotonic() - t0 < 1.0
-    assert not any(t.is_alive() for t in ctrl._threads)
-    s.close()
+    try:
+        assert wait_for(lambda: len(ctrl._conns) == 1 and all(t.is_alive() for t in ctrl._conns.values()))
+        threads = [*ctrl._threads, *ctrl._conns.values()]
+        assert len(threads) == 3 and all(t.is_alive() for t in threads)
+        returns(ctrl.stop, what="OSCController.stop with a client connected")
+        assert wait_for(lambda: not any(t.is_alive() for t in threads))
+        assert not ctrl._conns
+    finally:
+        s.close()
 
 
 def test_udp_only_option():

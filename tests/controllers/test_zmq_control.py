@@ -3,11 +3,11 @@
 import json
 import subprocess
 import sys
-import time
 
 import msgpack
 import pytest
 import zmq
+from waiting import returns, wait_for
 
 from facerig.control.source import ControllerContext
 from facerig.control.state import ControlState, SmoothingConfig
@@ -22,15 +22,16 @@ def make(cls=ZMQPullController, endpoint="tcp://127.0.0.1:*"):
     return cls(endpoint, ControllerContext(state)), state
 
 
-def wait_for(pred, timeout=3.0, action=None):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if action:
-            action()
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
+def stop_releases_everything(ctrl):
+    """stop() returns (under the hang guard: a ZeroMQ context whose sockets linger blocks term() for
+    good), the receive thread ends, and the endpoint can be bound again."""
+    address = ctrl.address
+    returns(ctrl.stop, what=f"{ctrl.name}.stop")
+    assert wait_for(lambda: not any(t.is_alive() for t in ctrl._threads))
+    assert ctrl._sock is None and ctrl._zctx is None
+    again, _ = make(type(ctrl), address)
+    again.start()
+    again.stop()
 
 
 def test_module_import_does_not_import_zmq():
@@ -101,9 +102,7 @@ def test_pull_receives_json_and_msgpack():
     finally:
         push.close()
         ctx.term()
-        t0 = time.monotonic()
-        ctrl.stop()
-        assert time.monotonic() - t0 < 1.0
+        stop_releases_everything(ctrl)
 
 
 def test_sub_is_subscribed_to_everything():
@@ -120,9 +119,7 @@ def test_sub_is_subscribed_to_everything():
     finally:
         pub.close()
         ctx.term()
-        t0 = time.monotonic()
-        ctrl.stop()
-        assert time.monotonic() - t0 < 1.0
+        stop_releases_everything(ctrl)
 
 
 @pytest.mark.parametrize("cls,flag", [(ZMQSubController, "--zmq-in"), (ZMQPullController, "--zmq-pull")])

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 
 import numpy as np
 import pytest
@@ -224,7 +223,10 @@ def test_first_frame_with_garbage_is_flagged_and_the_next_initialises(scene):
     assert rotation_error_deg(good.pose, scene["poses"][0]) < 1.0
 
 
-def test_per_frame_time_with_twenty_modes(scene):
+def test_twenty_modes_warm_started_converge_before_the_iteration_budget(scene):
+    """What bounds the per-frame cost with K=20: every warm-started frame converges before the Gauss-Newton
+    budget, over at most ``max_samples`` points.  How long that takes is a figure of the capture campaign
+    (its seconds per clip), not of a unit test (SPEC §8)."""
     tpl = scene["tpl"]
     rng = np.random.default_rng(7)
     v0 = tpl.vertices
@@ -236,17 +238,16 @@ def test_per_frame_time_with_twenty_modes(scene):
     basis = np.concatenate([scene["basis"], extra])
     stddev = np.r_[scene["stddev"], np.full(14, 3.0)]
     tracker = FaceTracker(tpl.vertices, basis, stddev, tpl.triangles, scene["camera"])
-    times = []
+    iterations = []
     for i, frame in enumerate(scene["frames"]):
         lm = landmarks(scene, i, 1.0, rng)
-        start = time.perf_counter()
         r = tracker.track(frame, lm)
-        times.append(time.perf_counter() - start)
+        iterations.append(r.iterations)
         assert r.ok and r.coeffs.shape == (20,)
         assert rotation_error_deg(r.pose, scene["poses"][i]) < 1.0
-    per_frame = float(np.median(times[1:]))
-    print(f"\nK=20: {1000 * per_frame:.1f} ms per frame (median)")
-    assert per_frame < 0.3  # target 0.1 s on 2 cores; generous here against machine load
+    assert iterations[0] == 0  # the first frame initialises from landmarks and becomes the appearance
+    assert all(0 < n < tracker.iterations for n in iterations[1:]), iterations
+    assert 0 < len(tracker._samples[0]) <= tracker.max_samples
 
 
 def test_model_and_argument_checks(scene):

@@ -6,7 +6,7 @@ demo head for the jaw drop the old compositor could not propagate to the chin.
 
 from __future__ import annotations
 
-import time
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -224,16 +224,47 @@ def test_d_demo_jaw_drop_moves_the_chin_below_the_mouth(demo):
     assert np.abs(moved[top]).max() < 0.05 * drop
 
 
-def test_blend_on_the_demo_head_is_fast(demo):
+def test_blend_factorises_once_and_only_back_substitutes_per_frame(demo, monkeypatch):
+    """What keeps blend() cheap (~50 us on the demo head): the Laplacian, the band and the LU factorisation
+    are built once, in the constructor; a frame is one back-substitution.  Counted, not timed (SPEC §8)."""
+    import scipy.sparse.linalg as spla
+
+    import facerig.compose.meshblend as meshblend
+
+    calls: Counter[str] = Counter()
+
+    def counted(name, fn):
+        def wrapper(*args, **kwargs):
+            calls[name] += 1
+            return fn(*args, **kwargs)
+        return wrapper
+
+    for name in ("splu", "spilu", "factorized", "spsolve"):  # every way to factorise a sparse matrix
+        monkeypatch.setattr(spla, name, counted(name, getattr(spla, name)))
+    for name in ("solve", "pinv", "lstsq", "inv"):
+        monkeypatch.setattr(np.linalg, name, counted(name, getattr(np.linalg, name)))
+    for name in ("cotangent_laplacian", "uniform_laplacian", "edge_distance"):
+        monkeypatch.setattr(meshblend, name, counted(name, getattr(meshblend, name)))
+
     blender = GeometryBlender.from_head(demo)
-    decoded = _decoded(demo.vertices, demo.region_vertices)
-    blender.blend(decoded)
-    times = []
+    assert calls["splu"] == 1 and calls["cotangent_laplacian"] == 1  # the spies see the constructor's work
+    built = dict(calls)
+
+    class CountingLU:  # the per-frame solve, counted
+        def __init__(self, lu):
+            self.lu, self.solves = lu, 0
+
+        def solve(self, rhs):
+            self.solves += 1
+            return self.lu.solve(rhs)
+
+    lu = blender._lu = CountingLU(blender._lu)
+    rng = np.random.default_rng(3)
     for _ in range(30):
-        t0 = time.perf_counter()
+        decoded = _decoded(demo.vertices + rng.normal(0, 0.5, demo.vertices.shape), demo.region_vertices)
         blender.blend(decoded)
-        times.append(time.perf_counter() - t0)
-    assert np.median(times) < 0.01  # ~50 us here; a loose bound that a per-frame factorisation would break
+    assert dict(calls) == built, "blend() factorised, solved densely or rebuilt the Laplacian per frame"
+    assert lu.solves == 30
 
 
 # ------------------------------------------------------------------------------------ (e) bad input

@@ -2,9 +2,12 @@
 disk, and depth 2 keeps order."""
 
 import dataclasses
+import logging
+import threading
 
 import numpy as np
 import pytest
+from waiting import returns, wait_for
 
 from facerig.compose.pipeline import DecodeOptions, ExactSource
 from facerig.control.state import ControlEvent, SmoothingConfig
@@ -125,11 +128,7 @@ def test_run_renders_every_frame_in_order_at_either_depth(synthetic_head, tmp_pa
         for k in range(3):
             server.control.apply(ControlEvent("t", (("eyes", 0, float(k)),)))
         assert server.run(frames=12) == 12
-        import time
-
-        deadline = time.time() + 5
-        while sink.sent < 12 and time.time() < deadline:  # the sink's own thread sends the last ones
-            time.sleep(0.01)
+        assert wait_for(lambda: sink.sent >= 12)  # the sink's own thread sends the last ones
     finally:
         server.close()
     seqs = [f.seq for f in sink.frames]
@@ -152,14 +151,29 @@ def test_bad_decode_and_pipeline_settings_name_the_key(tmp_path):
     assert dataclasses.asdict(DecodeOptions())["cache"] == "grid"
 
 
-def test_closing_during_a_grid_build_does_not_wait_for_it(synthetic_head, tmp_path):
-    import time
+def test_closing_during_a_grid_build_cancels_it(synthetic_head, tmp_path, caplog):
+    """close() during a first-run grid build cancels the build (polled after every small batch) instead of
+    waiting for it: the build thread has ended when close() returns (close waits 30 s at most, the build
+    would take minutes), nothing half-built is cached, decoding stays exact, and the cancel is logged."""
+    server = _server(synthetic_head, tmp_path, cells=400)  # 160,000 decodes per region: minutes if not cancelled
+    in_grid = []
+    for model in server.models.values():
+        def counting(z, decode=model.decode_batch):
+            if threading.current_thread().name == "facerig-grids":
+                in_grid.append(len(z))
+            return decode(z)
 
-    server = _server(synthetic_head, tmp_path, cells=400)  # 160,000 decodes: minutes if not cancelled
-    server.start()
-    time.sleep(0.3)
-    t0 = time.perf_counter()
-    server.close()
-    assert time.perf_counter() - t0 < 5
+        model.decode_batch = counting
+    try:
+        server.start()
+        assert wait_for(lambda: len(in_grid) >= 2)  # the build is under way
+        build = server._grid_thread
+        with caplog.at_level(logging.INFO, logger="facerig.compose.pipeline"):
+            returns(server.close, what="Server.close during a grid build")
+    finally:
+        server.close()
+    assert not build.is_alive()
+    assert server.grid_info == {} and sum(in_grid) < 400 * 400
     assert not list((tmp_path / "grids").glob("*.safetensors"))  # nothing half-built was cached
     assert all(isinstance(s, ExactSource) for s in server.preparer.sources.values())
+    assert any("latent grid build cancelled" in r.getMessage() for r in caplog.records), caplog.text

@@ -4,6 +4,7 @@ import threading
 import time
 
 import numpy as np
+from waiting import returns, wait_for
 
 from facerig.sinks.base import Frame, Sink, Topology
 
@@ -13,6 +14,7 @@ class SlowSink(Sink):
 
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)
+        self.sending = threading.Event()  # set once the worker is inside _send
         self.release = threading.Event()
         self.got = []
 
@@ -20,7 +22,8 @@ class SlowSink(Sink):
         pass
 
     def _send(self, frame):
-        self.release.wait(5)
+        self.sending.set()
+        self.release.wait()  # a consumer stuck until the test lets it go
         self.got.append(frame.seq)
         return True
 
@@ -33,17 +36,16 @@ def test_put_never_blocks_and_drops_the_oldest():
     sink = SlowSink("x", Topology(np.zeros((1, 3), np.int32), np.zeros((1, 2), np.float32)), queue_size=2)
     sink.start()
     try:
-        t0 = time.perf_counter()
-        for i in range(100):
-            sink.put(frame(i))
-        assert time.perf_counter() - t0 < 0.5  # generous: put() only appends under a lock
+        sink.put(frame(0))
+        assert wait_for(sink.sending.is_set)  # the worker holds frame 0 and its consumer is stuck
+        # put() does not wait for the consumer: were it to, these puts would block until release.
+        returns(lambda: [sink.put(frame(i)) for i in range(1, 100)], what="put() with the consumer stuck")
+        assert sink.got == []
         sink.release.set()
-        deadline = time.time() + 5
-        while 99 not in sink.got and time.time() < deadline:
-            time.sleep(0.01)
-        # The worker took one frame early; of the rest only the newest two survived the queue.
-        assert sink.got[-2:] == [98, 99]
-        assert sink.dropped == 100 - len(sink.got)
+        assert wait_for(lambda: 99 in sink.got)
+        # Of the 99 frames queued behind the stuck one, only the newest two survived the queue.
+        assert sink.got == [0, 98, 99]
+        assert sink.dropped == 97
         assert sink.stats()["dropped"] == sink.dropped
     finally:
         sink.release.set()
@@ -59,13 +61,9 @@ def test_a_failing_send_is_counted_not_fatal():
     sink = FailingSink("x", Topology(np.zeros((1, 3), np.int32), np.zeros((1, 2), np.float32)))
     sink.start()
     sink.put(frame(0))
-    deadline = time.time() + 5
-    while sink.send_dropped < 1 and time.time() < deadline:
-        time.sleep(0.01)
+    assert wait_for(lambda: sink.send_dropped >= 1)
     assert sink.send_dropped == 1
     sink.put(frame(1))
-    deadline = time.time() + 5
-    while sink.send_dropped < 2 and time.time() < deadline:
-        time.sleep(0.01)
+    assert wait_for(lambda: sink.send_dropped >= 2)
     assert sink.send_dropped == 2  # the worker survived the first failure
     sink.stop()

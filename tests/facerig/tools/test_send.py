@@ -1,9 +1,10 @@
 """``facerig send``: argument typing, errors, and round trips against a real OSC controller."""
 
 import socket
-import time
+import threading
 
 import pytest
+from waiting import wait_for
 
 from facerig.control.source import ControllerContext
 from facerig.control.state import ControlState, SmoothingConfig
@@ -61,12 +62,22 @@ def test_status_reply_is_returned(server, tcp):
 
 
 @pytest.mark.parametrize("tcp", [False, True])
-def test_message_without_reply_returns_none_after_timeout(server, tcp):
+def test_message_without_reply_returns_none_after_timeout(server, tcp, monkeypatch):
+    """No reply: None, and every wait send() makes is bounded by its ``timeout`` (seen on its sockets:
+    no blocking mode, no longer limit), so it cannot outwait the caller's deadline."""
     ctrl, state, to = server
-    t0 = time.monotonic()
+    me, limits = threading.get_ident(), []
+    settimeout = socket.socket.settimeout
+
+    def spy(sock, value):
+        if threading.get_ident() == me:  # the controller's threads set their own
+            limits.append(value)
+        return settimeout(sock, value)
+
+    monkeypatch.setattr(socket.socket, "settimeout", spy)
     assert send("/facerig/mouth/xy", ["1", "-0.5"], to=to, tcp=tcp, timeout=0.1) is None
-    assert time.monotonic() - t0 < 1.0
-    assert state.snapshot().targets["mouth"] == (1.0, -0.5)
+    assert limits and all(v is not None and 0 < v <= 0.1 for v in limits), limits
+    assert wait_for(lambda: state.snapshot().targets["mouth"] == (1.0, -0.5))
 
 
 def _closed_port(kind):
