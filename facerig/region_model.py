@@ -1,9 +1,13 @@
-"""The region model interface (SPEC §2) and its folder format.
+"""The region model interface (SPEC §2), its folder format, and the training hook's data and context.
 
 A region model maps a small latent vector to a texture patch and the region's vertices.  On disk it is
 a folder with ``config.json`` (plugin name, class name and versions stamped in) and
-``model.safetensors``; nothing is ever unpickled.  Plugins subclass :class:`RegionModel` and fill in
-four hooks: ``decode_batch``, ``encode``, ``_config`` / ``_tensors`` and ``_from_saved``.
+``model.safetensors``; nothing is ever unpickled.  Plugins subclass :class:`RegionModel`: five methods
+are required (``decode_batch``, ``encode``, ``_config``, ``_tensors``, ``_from_saved``); everything else
+the core calls on a model is declared here too, with a default that suits a numpy model (``encode_batch``
+loops over ``encode``, ``to`` is a no-op, no reduced-precision decode, not trainable).  ``facerig train``
+trains any plugin that implements :meth:`RegionModel.from_training`, handing it a :class:`TrainingData`
+and a :class:`TrainingContext`.
 
 This module imports numpy only, so plugin discovery stays light.
 """
@@ -11,27 +15,141 @@ This module imports numpy only, so plugin discovery stays light.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import tempfile
 from abc import ABC, abstractmethod
+from collections.abc import Callable
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
 from facerig import __version__
-from facerig.errors import PluginError
+from facerig.errors import FacerigError, PluginError
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 
 
+# -- what the training hook receives ------------------------------------------------------------------------
+class TrainingError(FacerigError):
+    """Training cannot start or cannot go on; the message says why and what was left on disk."""
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    """A region's frames as ``facerig train`` hands them to a plugin, already checked against the head.
+
+    ``patches`` (N, H, W, 3) uint8 as the dataset stores them, ``vertices`` (N, V, 3) float32 in mesh
+    units; the validation split likewise, or None when the dataset has none.  N >= 2.
+    """
+
+    patches: np.ndarray
+    vertices: np.ndarray
+    val_patches: np.ndarray | None = None
+    val_vertices: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.patches)
+
+    @property
+    def patch_shape(self) -> tuple[int, int]:
+        return int(self.patches.shape[1]), int(self.patches.shape[2])
+
+    @property
+    def vertex_count(self) -> int:
+        return int(self.vertices.shape[1])
+
+    @property
+    def val_frames(self) -> int:
+        return 0 if self.val_patches is None else len(self.val_patches)
+
+    def float_patches(self, split: str = "train") -> np.ndarray:
+        """The patches of ``split`` ("train" or "val") as float32 in [0, 1], the range models decode to."""
+        p = self.patches if split == "train" else self.val_patches
+        if p is None:
+            raise ValueError(f"{split}: this dataset has no {split} frames")
+        return p.astype(np.float32) / 255.0 if p.dtype == np.uint8 else p.astype(np.float32)
+
+
+class Distributed(Protocol):
+    """The process group of a ``torchrun`` launch (or one process): what a distributed hook needs."""
+
+    world: int  # number of processes
+    rank: int  # this process, 0 .. world - 1; rank 0 is the main one, the only one that writes files
+    device: str  # this process's device ("cpu", "cuda:LOCAL_RANK", ...)
+
+    @property
+    def is_main(self) -> bool: ...
+
+    def barrier(self) -> None: ...
+
+    def mean(self, values: list[float]) -> list[float]:
+        """The mean of ``values`` over all processes (the values themselves on one)."""
+        ...
+
+    def all_ok(self, ok: bool) -> bool:
+        """True on every process when ``ok`` is true on all of them (a collective: all must call it)."""
+        ...
+
+
+@dataclass
+class TrainingContext(ABC):
+    """What the core gives :meth:`RegionModel.from_training` besides the frames: the run's options,
+    where to keep checkpoints, the process group, a logger, and ways to add to the run's result.
+
+    ``preset``, ``epochs`` and ``seed`` are None when not given: the plugin picks its defaults.  ``epochs``
+    and ``resume`` reach only plugins that declare ``trains_in_epochs``; ``preset`` is one of the class's
+    ``presets`` (the core has checked it).  ``device`` is this process's.
+    """
+
+    region: str
+    plugin: str
+    device: str
+    preset: str | None
+    epochs: int | None
+    resume: bool
+    seed: int | None
+    progress: bool  # show a progress bar (on the main process)
+    work_dir: Path  # HEAD/.train/REGION: the plugin's own scratch space, kept between runs
+    checkpoint_path: Path  # where save_checkpoint writes and load_checkpoint reads (inside work_dir)
+    model_dir: Path  # where the core will write the model (name it in messages; do not write there)
+    dist: Distributed
+    log: logging.Logger
+    summary: dict[str, Any] = field(default_factory=dict)  # fields added to the run's summary (--json)
+    _after_save: list[Callable[[Path], dict[str, Any] | None]] = field(default_factory=list, init=False, repr=False)
+
+    @abstractmethod
+    def save_checkpoint(self, tensors: dict[str, np.ndarray], meta: dict[str, Any]) -> Path:
+        """Write ``tensors`` and the JSON-able ``meta`` (which must hold ``epoch``) to
+        :attr:`checkpoint_path` atomically, in facerig's checkpoint format (safetensors, no pickle)."""
+
+    @abstractmethod
+    def load_checkpoint(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """(tensors, meta) from :attr:`checkpoint_path`; TrainingError when there is none, it is corrupt,
+        or it belongs to another plugin or region."""
+
+    def after_save(self, callback: Callable[[Path], dict[str, Any] | None]) -> None:
+        """Call ``callback(model_folder)`` once the core has saved the model (main process only), e.g.
+        to write a loss curve beside it; a dict it returns is added to the run's summary."""
+        self._after_save.append(callback)
+
+
 class RegionModel(ABC):
-    """Base class of region models: whitened latents, batched decode, encode, save/load."""
+    """Base class of region models: whitened latents, batched decode, encode, save/load, training."""
 
     plugin_name: ClassVar[str]  # the entry-point name, stamped into config.json
     format_version: ClassVar[int] = 1
+
+    # What the class declares about itself; the defaults suit a model fitted in one step.
+    whitened: ClassVar[bool] = False  # latents have zero mean and unit covariance over the training frames
+    presets: ClassVar[tuple[str, ...]] = ()  # names `facerig train --preset` accepts; () = it does not apply
+    trains_in_epochs: ClassVar[bool] = False  # from_training honours ctx.epochs and ctx.resume
+    distributed_training: ClassVar[bool] = False  # from_training runs on every torchrun process, not just rank 0
 
     latent_dim: int
     latent_bounds: np.ndarray  # (latent_dim, 2): low, high per axis; at least -4..+4
@@ -59,6 +177,49 @@ class RegionModel(ABC):
     @abstractmethod
     def _from_saved(cls, config: dict[str, Any], tensors: dict[str, np.ndarray]) -> RegionModel:
         """Rebuild from what :meth:`_config` and :meth:`_tensors` returned.  Raise ValueError if wrong."""
+
+    # -- optional hooks, with defaults --------------------------------------------------------------
+    def encode_batch(self, patches: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+        """(N, H, W, 3) patches in [0, 1] and (N, V, 3) vertices -> (N, D) float32 latents.
+
+        Default: :meth:`encode` frame by frame; override when a batch is cheaper.
+        """
+        patches, vertices = np.asarray(patches), np.asarray(vertices)
+        if len(patches) != len(vertices):
+            raise ValueError(f"vertices: {len(vertices)} frames, but patches has {len(patches)}")
+        out = np.zeros((len(patches), self.latent_dim), np.float32)
+        for i, (p, v) in enumerate(zip(patches, vertices, strict=True)):
+            out[i] = np.asarray(self.encode(p, v), np.float32).reshape(self.latent_dim)
+        return out
+
+    def to(self, device: str) -> RegionModel:
+        """Decode and encode on ``device`` ("cpu", "cuda", ...) from now on; returns self.
+
+        Default: nothing to move (a numpy model runs on the CPU whatever the device).
+        """
+        return self
+
+    def reduced_precision(self, device: str) -> AbstractContextManager | None:
+        """A context manager inside which :meth:`decode_batch` runs at reduced precision on ``device``
+        (``facerig bench`` reports its speed and its error against full precision), or None: not
+        supported (the default)."""
+        return None
+
+    @classmethod
+    def from_training(cls, data: TrainingData, ctx: TrainingContext) -> RegionModel | None:
+        """Train a new model on ``data`` (or resume one from ``ctx.load_checkpoint()``); ``facerig train``
+        saves what this returns into the head and reports its metrics.
+
+        Raise :class:`TrainingError` (or ValueError about the data) with one clear line.  Called on the
+        main process only, unless the class declares ``distributed_training``; then on every process,
+        and may return None on all but the main one.  Default: this plugin cannot be trained.
+        """
+        raise TrainingError(_not_trainable(cls))
+
+    @classmethod
+    def is_trainable(cls) -> bool:
+        """Whether the class implements :meth:`from_training` (checked before anything is written)."""
+        return getattr(cls.from_training, "__func__", None) is not RegionModel.from_training.__func__
 
     # -- provided -----------------------------------------------------------------------------------
     def clamp(self, z: np.ndarray) -> np.ndarray:
@@ -138,6 +299,11 @@ class RegionModel(ABC):
         except (ValueError, KeyError) as exc:
             raise PluginError(f"{path}: {exc}") from None
         return model
+
+
+def _not_trainable(cls: type) -> str:
+    return (f"plugin {getattr(cls, 'plugin_name', cls.__name__)!r} cannot be trained: "
+            f"{cls.__module__}.{cls.__qualname__} does not implement RegionModel.from_training")
 
 
 def read_model_config(path: str | Path) -> dict[str, Any]:

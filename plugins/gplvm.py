@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from facerig.region_model import RegionModel, check_training_data
+from facerig.region_model import RegionModel, TrainingContext, TrainingData, check_training_data
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,7 @@ class GPLVMRegionModel(RegionModel):
     """GPLVM over the joint texture + geometry vector; whitened 2-D (or q-D) latents."""
 
     plugin_name = "gplvm"
+    whitened = True
 
     def __init__(
         self,
@@ -160,6 +161,11 @@ class GPLVMRegionModel(RegionModel):
         return len(self.basis_patch)
 
     # -- fitting ------------------------------------------------------------------------------------
+    @classmethod
+    def from_training(cls, data: TrainingData, ctx: TrainingContext) -> GPLVMRegionModel:
+        """``facerig train``: :meth:`fit` with its defaults (the paper's 2-D latent space), in one step."""
+        return cls.fit(data.float_patches(), data.vertices)
+
     @classmethod
     def fit(
         cls,

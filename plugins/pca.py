@@ -27,9 +27,16 @@ from typing import Any
 
 import numpy as np
 
-from facerig.region_model import RegionModel, check_rotation, check_training_data
+from facerig.region_model import (
+    RegionModel,
+    TrainingContext,
+    TrainingData,
+    check_rotation,
+    check_training_data,
+)
 
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
+TRAIN_LATENT_DIM = 20  # `facerig train`: the paper's linear baseline (§6) has 20 components
 EXTENT_MARGIN = 0.15  # fraction of the training latents' range a decode may go beyond it
 _RANK_TOLERANCE = 1e-10  # eigenvalues this small, relative to the largest, are treated as zero
 
@@ -42,6 +49,7 @@ class PCARegionModel(RegionModel):
     """
 
     plugin_name = "pca"
+    whitened = True
 
     def __init__(
         self,
@@ -153,6 +161,12 @@ class PCARegionModel(RegionModel):
             geometry_weight=w,
             latent_extent=_extent(scores),
         )
+
+    @classmethod
+    def from_training(cls, data: TrainingData, ctx: TrainingContext) -> PCARegionModel:
+        """``facerig train``: the paper's baseline, :data:`TRAIN_LATENT_DIM` components (at most N - 1, the
+        rank of N centred frames), fitted in one step."""
+        return cls.fit(data.float_patches(), data.vertices, latent_dim=min(TRAIN_LATENT_DIM, len(data) - 1))
 
     def rotated(self, rotation: np.ndarray, training_latents: np.ndarray | None = None) -> PCARegionModel:
         """The same model with latents ``z' = rotation @ z``; an orthogonal rotation keeps them whitened.

@@ -51,12 +51,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from facerig.region_model import RegionModel, check_rotation
+from facerig.region_model import RegionModel, TrainingContext, TrainingData, check_rotation
 
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
 _EIG_FLOOR = 1e-10  # whitening: covariance eigenvalues below this (relative) are lifted to it
@@ -351,11 +352,16 @@ def nets():
 class VAERegionModel(RegionModel):
     """The paper's VAE: ``decode_batch`` and ``encode`` work in whitened latent units.
 
-    Build an untrained one with :meth:`create` (the trainer in :mod:`facerig.models.training` does), train
-    ``model.net``, then call :meth:`fit_whitening` with the training frames before saving.
+    :meth:`from_training` (``facerig train``) runs the loop in :mod:`facerig_plugins.vae_training`.  By hand:
+    build an untrained one with :meth:`create`, train ``model.net``, then call :meth:`fit_whitening` with the
+    training frames before saving.
     """
 
     plugin_name = "vae"
+    whitened = True
+    presets = tuple(PRESETS)
+    trains_in_epochs = True
+    distributed_training = True
 
     def __init__(self, config: VAEConfig, patch_shape: tuple[int, int], vertex_count: int,
                  vertex_mean: np.ndarray, vertex_std: float, preset: str | None = None) -> None:
@@ -382,7 +388,13 @@ class VAERegionModel(RegionModel):
         self._unwhiten = np.eye(config.latent_dim, dtype=np.float32)
 
     # -- building and training support ---------------------------------------------------------------
-    presets = tuple(PRESETS)
+    @classmethod
+    def from_training(cls, data: TrainingData, ctx: TrainingContext) -> VAERegionModel | None:
+        """The paper's training loop (§5.1); preset ``cpu`` on the CPU and ``paper`` on CUDA unless
+        ``ctx.preset`` names one.  Imports torch (and the loop's module) only now."""
+        from facerig_plugins.vae_training import train
+
+        return train(cls, data, ctx)
 
     @classmethod
     def preset_config(cls, name: str) -> VAEConfig:
@@ -473,6 +485,12 @@ class VAERegionModel(RegionModel):
         """Move the network (``"cpu"``, ``"cuda"``, ...) for decoding and encoding; returns self."""
         self.net.to(device)
         return self
+
+    def reduced_precision(self, device: str) -> AbstractContextManager:
+        """bfloat16 autocast on ``device``'s type: the network's convolutions in half the bits."""
+        import torch
+
+        return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
 
     def _device(self):
         return next(self.net.parameters()).device

@@ -116,10 +116,7 @@ def reconstruct(model, patches: np.ndarray, vertices: np.ndarray) -> tuple[np.nd
     """Encode then decode frames through ``model``: (latents, patches, vertices).  Patches in [0, 1]."""
     patches = np.asarray(patches, np.float32)
     vertices = np.asarray(vertices, np.float32)
-    if hasattr(model, "encode_batch"):
-        z = np.asarray(model.encode_batch(patches, vertices), np.float32)
-    else:
-        z = np.stack([np.asarray(model.encode(p, v), np.float32) for p, v in zip(patches, vertices, strict=True)])
+    z = np.asarray(model.encode_batch(patches, vertices), np.float32)
     rec_p, rec_v = model.decode_batch(z.reshape(len(patches), model.latent_dim))
     return z, np.asarray(rec_p), np.asarray(rec_v)
 

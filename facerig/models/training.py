@@ -1,25 +1,30 @@
-"""``facerig train``: fit one region model on a prepared dataset and write it into a head folder (SPEC §1).
+"""``facerig train``: train one region model on a prepared dataset and write it into a head folder (SPEC §1).
 
-A plugin with a ``fit`` classmethod and no iterative training (``pca``) is fitted in one call.  The ``vae``
-plugin runs the paper's training loop (§5.1): texture L1 (or L2) + geometry MSE + beta * KL + an
-adversarial loss from a PatchGAN discriminator, Adam at the preset's learning rate, the preset's batch.
+The core does what is the same for every plugin; the plugin's :meth:`RegionModel.from_training` does the
+training itself (``vae``: the paper's loop in ``facerig_plugins.vae_training``; ``pca``, ``gplvm`` and
+third-party models their own).  The core:
+
+- finds the plugin through the ``facerig.regions`` entry points (never by name), refuses one that is not
+  trainable and a ``--preset`` it does not list, warns about ``--preset/--epochs/--resume`` it ignores;
+- loads and checks the region's train and val frames, creates HEAD from DATASET/head when missing and
+  checks the dataset was made for it;
+- hands the plugin a :class:`TrainingData` and a :class:`TrainingContext` (device, options, the work
+  folder, checkpoint helpers in the format below, the process group under torchrun, a logger);
+- saves the returned model, points head.toml at it, and reports reconstruction metrics.
 
 Files, for head folder HEAD and region NAME::
 
-    HEAD/regions/NAME/           config.json + model.safetensors (written at the end, atomically), loss.png
+    HEAD/regions/NAME/           config.json + model.safetensors (written at the end, atomically), and what
+                                 the plugin adds after the save (the vae: loss.png)
     HEAD/head.toml               NAME's entry (roi, plugin, path) added or replaced; other regions kept
     HEAD/.train/NAME/checkpoint.safetensors
-                                 after every epoch, atomically: network, discriminator and optimiser
-                                 tensors, with the run's settings, epoch and loss history as JSON in the
-                                 safetensors header (no pickle); ``resume=True`` continues from it
+                                 ``ctx.save_checkpoint``: one safetensors file, written atomically, the
+                                 plugin's tensors with its JSON settings (format, plugin, region, epoch, ...)
+                                 in the header (no pickle); ``ctx.load_checkpoint`` reads it for --resume
 
-Randomness: torch, numpy and ``random`` are seeded from ``seed`` before the network is built, and again
-at the start of every epoch from (seed, epoch, rank); the shuffle order is a function of (seed, epoch).
-A resumed run therefore continues exactly as the uninterrupted one would.
-
-Distributed: under ``torchrun`` (``WORLD_SIZE`` > 1) every process trains on its share of the frames
-(DistributedSampler) with the networks wrapped in DistributedDataParallel, on gloo (CPU) or NCCL (CUDA);
-only rank 0 writes files.
+Distributed: under ``torchrun`` (``WORLD_SIZE`` > 1) a plugin that declares ``distributed_training`` runs
+on every process (gloo on CPU, NCCL on CUDA) and gets the process group as ``ctx.dist``; others run on
+rank 0 alone.  Only rank 0 writes files.
 
 Errors (a dataset from another head, a corrupt or mismatched checkpoint, NaN losses, no CUDA) raise
 :class:`TrainingError` with one line that says what is wrong; nothing already on disk is overwritten.
@@ -31,7 +36,6 @@ import dataclasses
 import json
 import logging
 import os
-import random
 import shutil
 import tempfile
 import time
@@ -41,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from facerig.errors import FacerigError
+from facerig.region_model import RegionModel, TrainingContext, TrainingData, TrainingError
 
 log = logging.getLogger(__name__)
 
@@ -52,15 +57,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 TRAIN_DIR = ".train"
 CHECKPOINT_FILE = "checkpoint.safetensors"
-LOSS_PNG = "loss.png"
 CHECKPOINT_FORMAT = 1
-PCA_LATENT_DIM = 20  # the paper's linear baseline (§6): 20 components
-_BUILTIN = {"vae": "facerig_plugins.vae:VAERegionModel", "pca": "facerig_plugins.pca:PCARegionModel"}
 _NEUTRAL_TOLERANCE = 0.02  # RMS neutral-shape difference, relative to the mesh's size, that means "another head"
-
-
-class TrainingError(FacerigError):
-    """Training cannot start or cannot go on; the message says why and what was left on disk."""
 
 
 # -- the entry point --------------------------------------------------------------------------------------
@@ -77,17 +75,21 @@ def train_region(
     progress: bool = True,
     registry: Any = None,
 ) -> dict[str, Any]:
-    """Train region ``region`` of ``dataset`` with ``plugin`` into head folder ``out_head``; returns a summary.
+    """Train region ``region`` of ``dataset`` with ``plugin`` into head folder ``out_head``; returns a summary
+    ({} on processes other than rank 0).
 
-    ``preset`` defaults to ``cpu`` on the CPU and ``paper`` on CUDA (plugins with presets only);
-    ``epochs`` overrides the preset's.  ``seed`` defaults to 0 (or the checkpoint's when resuming).
+    ``preset``, ``epochs`` and ``seed`` default to the plugin's choice (the vae: preset ``cpu`` on the CPU
+    and ``paper`` on CUDA, the preset's epochs, seed 0 or the checkpoint's).
     """
-    from facerig.capture.dataset import Manifest, load_region_frames
+    from facerig.capture.dataset import Manifest
     from facerig.head import RegionSpec
 
     dataset, out_head = Path(dataset), Path(out_head)
     cls = _plugin_class(plugin, registry)
-    name = getattr(cls, "plugin_name", str(plugin))
+    name = cls.plugin_name
+    if not cls.is_trainable():
+        raise TrainingError(f"plugin {name!r} cannot be trained: {cls.__module__}.{cls.__qualname__} does not "
+                            f"implement RegionModel.from_training")
     manifest = Manifest.load(dataset)
     entry = manifest.region(region)
     spec = RegionSpec(name=region, roi=tuple(int(v) for v in entry.roi), plugin=name, path=f"regions/{region}")
@@ -97,11 +99,90 @@ def train_region(
         raise TrainingError(f"region {region!r}: {exc}") from None
     if epochs is not None and (isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1):
         raise TrainingError(f"epochs: expected a positive integer, got {epochs!r}")
-    if preset is not None and _is_iterative(cls):
-        try:
-            cls.preset_config(preset)
-        except ValueError as exc:
-            raise TrainingError(f"--preset: {exc}") from None
+    _check_options(cls, preset, epochs, resume)
+    data = _load_data(dataset, region, entry)
+
+    dist = _Dist.start(device)
+    try:
+        if dist.is_main:
+            _ensure_head(dataset, out_head)
+        dist.barrier()
+        head = _check_head(dataset, out_head, manifest, entry)
+        work = out_head / TRAIN_DIR / region
+        ctx = _Context(region=region, plugin=name, device=dist.device, preset=preset, epochs=epochs, resume=resume,
+                       seed=seed, progress=progress, work_dir=work, checkpoint_path=work / CHECKPOINT_FILE,
+                       model_dir=out_head / spec.path, dist=dist, log=log)
+        summary: dict[str, Any] = {}
+        if dist.is_main or cls.distributed_training:
+            t0 = time.perf_counter()
+            try:
+                model = cls.from_training(data, ctx)
+            except ValueError as exc:
+                raise TrainingError(f"plugin {name!r} on region {region!r}: {exc}") from None
+            seconds = time.perf_counter() - t0
+            if dist.is_main:
+                summary = _finish(cls, ctx, data, model, seconds, head, out_head, spec)
+        dist.barrier()
+        return summary
+    finally:
+        dist.close()
+
+
+class _Context(TrainingContext):
+    """The core's :class:`TrainingContext`: checkpoints in the format of :func:`save_checkpoint`."""
+
+    def save_checkpoint(self, tensors: dict[str, np.ndarray], meta: dict[str, Any]) -> Path:
+        if "epoch" not in meta:
+            raise ValueError("checkpoint meta: needs an 'epoch'")
+        save_checkpoint(self.checkpoint_path, tensors,
+                        {"format": CHECKPOINT_FORMAT, "plugin": self.plugin, "region": self.region, **meta})
+        return self.checkpoint_path
+
+    def load_checkpoint(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        path = self.checkpoint_path
+        if not path.is_file():
+            raise TrainingError(f"--resume: no checkpoint at {path}; train without --resume to start")
+        tensors, meta = load_checkpoint(path)
+        for key, want in (("plugin", self.plugin), ("region", self.region)):
+            if meta.get(key) != want:
+                raise TrainingError(f"{path}: the checkpoint's {key} is {meta.get(key)!r}, this run's {want!r}; "
+                                    f"train without --resume to start over")
+        return tensors, meta
+
+
+# -- plugins ------------------------------------------------------------------------------------------------
+def _plugin_class(plugin: str | type, registry: Any) -> type[RegionModel]:
+    """The region model class: given, or registered under ``plugin`` in the ``facerig.regions`` group."""
+    if isinstance(plugin, type):
+        if not issubclass(plugin, RegionModel):
+            raise TrainingError(f"{plugin.__qualname__}: not a subclass of facerig.region_model.RegionModel")
+        return plugin
+    if registry is None:
+        from facerig.registry import Registry
+
+        registry = Registry()
+    from facerig.registry import REGIONS
+
+    return registry.get(REGIONS, plugin)
+
+
+def _check_options(cls: type[RegionModel], preset: str | None, epochs: int | None, resume: bool) -> None:
+    """Refuse a preset the plugin does not list; warn about options it does not take."""
+    name = cls.plugin_name
+    if preset is not None and cls.presets and preset not in cls.presets:
+        raise TrainingError(f"--preset: no {name} preset {preset!r} (presets: {', '.join(cls.presets)})")
+    takes = {"--preset": bool(cls.presets), "--epochs": cls.trains_in_epochs, "--resume": cls.trains_in_epochs}
+    given = {"--preset": preset is not None, "--epochs": epochs is not None, "--resume": resume}
+    ignored = [flag for flag in takes if given[flag] and not takes[flag]]
+    if ignored:
+        why = "is fitted in one step" if not cls.trains_in_epochs else "has no presets"
+        log.warning("plugin %s %s: %s %s not apply", name, why, " and ".join(ignored),
+                    "does" if len(ignored) == 1 else "do")
+
+
+def _load_data(dataset: Path, region: str, entry: Any) -> TrainingData:
+    """The region's train and val frames, checked against the manifest."""
+    from facerig.capture.dataset import load_region_frames
 
     train = load_region_frames(dataset, region, "train")
     try:
@@ -115,83 +196,8 @@ def train_region(
             _check_frames(dataset, region, split, frames, entry)
     if len(train["patches"]) < 2:
         raise TrainingError(f"{dataset}: region {region!r} has {len(train['patches'])} training frame(s); need 2")
-
-    dist = _Dist.start(device)
-    try:
-        if dist.is_main:
-            _ensure_head(dataset, out_head)
-        dist.barrier()
-        head = _check_head(dataset, out_head, manifest, entry)
-        work = out_head / TRAIN_DIR / region
-        ctx = _Run(dataset=dataset, region=region, plugin=name, cls=cls, head_root=out_head, head=head,
-                   spec=spec, train=train, val=val, preset=preset, epochs=epochs, device=dist.device,
-                   resume=resume, seed=seed, progress=progress, dist=dist, work=work)
-        if _is_iterative(cls):
-            summary = _train_vae(ctx)
-        else:
-            summary = _fit_direct(ctx)
-        dist.barrier()
-        return summary
-    finally:
-        dist.close()
-
-
-@dataclasses.dataclass
-class _Run:
-    """Everything one training run needs, resolved and checked."""
-
-    dataset: Path
-    region: str
-    plugin: str
-    cls: type
-    head_root: Path
-    head: Any  # facerig.head.Head
-    spec: Any  # the RegionSpec written into head.toml
-    train: dict[str, Any]
-    val: dict[str, Any] | None
-    preset: str | None
-    epochs: int | None
-    device: str
-    resume: bool
-    seed: int | None
-    progress: bool
-    dist: _Dist
-    work: Path
-
-    @property
-    def model_dir(self) -> Path:
-        return self.head_root / self.spec.path
-
-
-# -- plugins ------------------------------------------------------------------------------------------------
-def _plugin_class(plugin: str | type, registry: Any) -> type:
-    from facerig.errors import PluginError
-    from facerig.region_model import RegionModel
-
-    if isinstance(plugin, type):
-        return plugin
-    if registry is None:
-        from facerig.registry import Registry
-
-        registry = Registry()
-    try:
-        return registry.get("facerig.regions", plugin)
-    except PluginError:
-        if plugin not in _BUILTIN:
-            raise
-        # A built-in whose entry point is not (yet) in this installation's metadata.
-        import importlib
-
-        module, attr = _BUILTIN[plugin].split(":")
-        cls = getattr(importlib.import_module(module), attr)
-        if not issubclass(cls, RegionModel):
-            raise
-        return cls
-
-
-def _is_iterative(cls: type) -> bool:
-    """Plugins trained by the loop here expose ``create`` + ``make_discriminator`` (the vae)."""
-    return hasattr(cls, "create") and hasattr(cls, "make_discriminator")
+    return TrainingData(train["patches"], train["vertices"], None if val is None else val["patches"],
+                        None if val is None else val["vertices"])
 
 
 # -- dataset and head checks ------------------------------------------------------------------------------
@@ -266,345 +272,71 @@ def _check_head(dataset: Path, out_head: Path, manifest: Any, entry: Any):
 
 
 # -- writing the result -------------------------------------------------------------------------------------
-def _write_region(ctx: _Run, model: Any) -> Path:
+def _finish(cls: type[RegionModel], ctx: _Context, data: TrainingData, model: Any, seconds: float, head: Any,
+            head_root: Path, spec: Any) -> dict[str, Any]:
+    """Check what the plugin returned, save it into the head, run its after-save callbacks, summarise."""
+    name = cls.plugin_name
+    if not isinstance(model, RegionModel):
+        raise TrainingError(f"plugin {name!r}: from_training returned {type(model).__name__}, not a RegionModel")
+    if model.plugin_name != name:
+        raise TrainingError(f"plugin {name!r}: from_training returned a {model.plugin_name!r} model")
+    if tuple(model.patch_shape) != data.patch_shape or int(model.vertex_count) != data.vertex_count:
+        raise TrainingError(f"plugin {name!r}: the model's patch {tuple(model.patch_shape)} and {model.vertex_count} "
+                            f"vertices do not match the region's {data.patch_shape} and {data.vertex_count}")
+    model.to("cpu")
+    path = _write_region(head_root, ctx.region, spec, model)
+    extra: dict[str, Any] = {}
+    for callback in ctx._after_save:
+        extra.update(callback(path) or {})
+    mpu = head.spec.metres_per_unit
+    summary: dict[str, Any] = {
+        "region": ctx.region, "plugin": name, "latent_dim": int(model.latent_dim), "train_frames": len(data),
+        "val_frames": data.val_frames, "seconds": seconds, "model": str(path), "head": str(head_root),
+        "metrics": {"train": _metrics(model, data.patches, data.vertices, mpu),
+                    "val": _metrics(model, data.val_patches, data.val_vertices, mpu)},
+    }
+    summary.update(ctx.summary)
+    summary.update(extra)
+    return summary
+
+
+def _write_region(head_root: Path, region: str, spec: Any, model: RegionModel) -> Path:
     """Save the model folder, then point head.toml's entry for the region at it (both atomic)."""
     from facerig.config import dump_toml, to_table
     from facerig.head import HEAD_FILE, load_head
 
-    model.save(ctx.model_dir)
+    model_dir = head_root / spec.path
+    model.save(model_dir)
     # Re-read head.toml now, not the copy from the start of training: another region may have been
     # trained into the same head meanwhile (e.g. eyes and mouth in parallel) and must not be dropped.
-    spec = load_head(ctx.head_root).spec
-    regions = [r for r in spec.regions if r.name != ctx.region]
-    pos = next((i for i, r in enumerate(spec.regions) if r.name == ctx.region), len(regions))
-    regions.insert(pos, ctx.spec)
-    new = dataclasses.replace(spec, regions=tuple(regions))
-    path = ctx.head_root / HEAD_FILE
-    fd, tmp = tempfile.mkstemp(prefix=f".{HEAD_FILE}.", dir=ctx.head_root)
+    current = load_head(head_root).spec
+    regions = [r for r in current.regions if r.name != region]
+    pos = next((i for i, r in enumerate(current.regions) if r.name == region), len(regions))
+    regions.insert(pos, spec)
+    new = dataclasses.replace(current, regions=tuple(regions))
+    path = head_root / HEAD_FILE
+    fd, tmp = tempfile.mkstemp(prefix=f".{HEAD_FILE}.", dir=head_root)
     with os.fdopen(fd, "w") as f:
         f.write(dump_toml(to_table(new)))
     os.chmod(tmp, 0o644)
     os.replace(tmp, path)
-    return ctx.model_dir
+    return model_dir
 
 
-def _metrics(model: Any, frames: dict[str, Any] | None, metres_per_unit: float) -> dict[str, float] | None:
+def _metrics(model: RegionModel, patches: np.ndarray | None, vertices: np.ndarray | None,
+             metres_per_unit: float) -> dict[str, float] | None:
     """Reconstruction errors through encode -> decode (SPEC §6 units)."""
-    if frames is None or not len(frames["patches"]):
+    if patches is None or not len(patches):
         return None
     tex_err, geo_err, n = 0.0, 0.0, 0
-    for i in range(0, len(frames["patches"]), 16):
-        p = frames["patches"][i : i + 16].astype(np.float32) / 255.0
-        v = frames["vertices"][i : i + 16]
-        if hasattr(model, "encode_batch"):
-            z = model.encode_batch(p, v)
-        else:
-            z = np.stack([model.encode(a, b) for a, b in zip(p, v, strict=True)])
-        rp, rv = model.decode_batch(z)
+    for i in range(0, len(patches), 16):
+        p = patches[i : i + 16].astype(np.float32) / 255.0
+        v = vertices[i : i + 16]
+        rp, rv = model.decode_batch(model.encode_batch(p, v))
         tex_err += float(np.abs(rp - p).mean()) * len(p)
         geo_err += float(np.abs(rv - v).mean()) * len(p)
         n += len(p)
     return {"texture_mae": tex_err / n, "geometry_mad_m": geo_err / n * metres_per_unit}
-
-
-def _fit_direct(ctx: _Run) -> dict[str, Any]:
-    """Plugins fitted in one call (pca): latent_dim 20 for pca as in the paper, capped at N - 1."""
-    if ctx.preset is not None or ctx.epochs is not None or ctx.resume:
-        log.warning("plugin %s is fitted in one step: --preset, --epochs and --resume do not apply", ctx.plugin)
-    if not hasattr(ctx.cls, "fit"):
-        raise TrainingError(f"plugin {ctx.plugin!r} has no training procedure that facerig train knows "
-                            f"(neither fit() nor the iterative interface)")
-    if not ctx.dist.is_main:
-        return {}
-    t0 = time.perf_counter()
-    patches = ctx.train["patches"].astype(np.float32) / 255.0
-    kwargs = {"latent_dim": min(PCA_LATENT_DIM, len(patches) - 1)} if ctx.plugin == "pca" else {}
-    try:
-        model = ctx.cls.fit(patches, ctx.train["vertices"], **kwargs)
-    except ValueError as exc:
-        raise TrainingError(f"plugin {ctx.plugin!r} on region {ctx.region!r}: {exc}") from None
-    seconds = time.perf_counter() - t0
-    path = _write_region(ctx, model)
-    mpu = ctx.head.spec.metres_per_unit
-    return {"region": ctx.region, "plugin": ctx.plugin, "latent_dim": int(model.latent_dim),
-            "train_frames": len(patches), "val_frames": 0 if ctx.val is None else len(ctx.val["patches"]),
-            "seconds": seconds, "model": str(path), "head": str(ctx.head_root),
-            "metrics": {"train": _metrics(model, ctx.train, mpu), "val": _metrics(model, ctx.val, mpu)}}
-
-
-# -- the VAE loop -------------------------------------------------------------------------------------------
-def _seed_all(seed: int) -> None:
-    import torch
-
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-def _gan_loss(kind: str, logits, real: bool):
-    import torch.nn.functional as F
-
-    target = logits.new_full(logits.shape, 1.0 if real else 0.0)
-    if kind == "lsgan":
-        return F.mse_loss(logits, target)
-    return F.binary_cross_entropy_with_logits(logits, target)
-
-
-def vae_losses(cfg: Any, net, x, v) -> tuple[Any, dict[str, Any]]:
-    """One forward pass: (generator outputs, reconstruction and KL terms); kept apart so tests can poison it.
-
-    ``x`` (B, 3, H, W) in [0, 1], ``v`` (B, 3V) normalised vertices.
-    """
-    import torch
-    import torch.nn.functional as F
-
-    tex, geo, mu, logvar = net(x, v)
-    rec_t = F.l1_loss(tex, x) if cfg.texture_loss == "l1" else F.mse_loss(tex, x)
-    rec_g = F.mse_loss(geo, v)
-    kl = (-0.5 * torch.sum(1 + logvar - mu.pow(2) - logvar.exp(), dim=1)).mean()
-    return tex, {"texture": rec_t, "geometry": rec_g, "kl": kl}
-
-
-_LOSS_KEYS = ("total", "texture", "geometry", "kl", "adversarial", "discriminator")
-
-
-def _train_vae(ctx: _Run) -> dict[str, Any]:
-    import torch
-
-    cls, dist, dev = ctx.cls, ctx.dist, torch.device(ctx.device)
-    ck_path = ctx.work / CHECKPOINT_FILE
-    patches, verts = ctx.train["patches"], ctx.train["vertices"]
-    n_train = len(patches)
-
-    ck = None
-    if ctx.resume:
-        if not ck_path.is_file():
-            raise TrainingError(f"--resume: no checkpoint at {ck_path}; train without --resume to start")
-        ck = load_checkpoint(ck_path)
-        meta = ck[1]
-        for key, want in (("plugin", ctx.plugin), ("region", ctx.region),
-                          ("patch_shape", list(patches.shape[1:3])), ("vertex_count", int(verts.shape[1]))):
-            if meta.get(key) != want:
-                raise TrainingError(f"{ck_path}: the checkpoint's {key} is {meta.get(key)!r}, this run's {want!r}; "
-                                    f"train without --resume to start over")
-        if ctx.preset is not None and ctx.preset != meta.get("preset"):
-            raise TrainingError(f"{ck_path}: the checkpoint was trained with preset {meta.get('preset')!r}, "
-                                f"not {ctx.preset!r}; leave --preset out to resume it")
-        preset = meta.get("preset")
-        try:
-            cfg = cls.config_from_dict(meta["config"])
-        except (ValueError, KeyError, TypeError) as exc:
-            raise TrainingError(f"{ck_path}: bad settings in the checkpoint ({exc})") from None
-        seed = int(meta.get("seed", 0)) if ctx.seed is None else int(ctx.seed)
-    else:
-        preset = ctx.preset or ("cpu" if dev.type == "cpu" else "paper")
-        cfg = cls.preset_config(preset)
-        seed = 0 if ctx.seed is None else int(ctx.seed)
-        if ck_path.exists() and dist.is_main:
-            log.info("starting afresh: %s will be replaced after the first epoch (--resume continues it)", ck_path)
-    if ctx.epochs is not None:
-        cfg = dataclasses.replace(cfg, epochs=int(ctx.epochs))
-    start_epoch = int(ck[1]["epoch"]) if ck else 0
-    if start_epoch > cfg.epochs:
-        raise TrainingError(f"{ck_path}: the checkpoint has {start_epoch} epochs already, more than "
-                            f"--epochs {cfg.epochs}")
-
-    # The model: fresh (normalisation from the training frames) or the checkpoint's.
-    _seed_all(seed)
-    if ck:
-        tensors, meta = ck
-        try:
-            model = cls(cfg, tuple(meta["patch_shape"]), int(meta["vertex_count"]), tensors["norm.vertex_mean"],
-                        float(meta["vertex_std"]), preset=preset)
-        except (KeyError, ValueError) as exc:
-            raise TrainingError(f"{ck_path}: cannot rebuild the model ({exc})") from None
-    else:
-        model = cls.create(cfg, patches, verts, preset=preset)
-    net = model.net.to(dev)
-    gan = cfg.adversarial_weight > 0
-    disc = model.make_discriminator().to(dev) if gan else None
-    opt_g = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    opt_d = torch.optim.Adam(disc.parameters(), lr=cfg.lr) if gan else None
-    history: list[dict[str, float]] = []
-    steps_done = 0
-    if ck:
-        tensors, meta = ck
-        _load_module(net, tensors, "net.", ck_path)
-        _load_optimizer(opt_g, tensors, "opt_g.", meta["opt_g"], ck_path)
-        if gan:
-            if "opt_d" not in meta:
-                raise TrainingError(f"{ck_path}: the checkpoint has no discriminator")
-            _load_module(disc, tensors, "disc.", ck_path)
-            _load_optimizer(opt_d, tensors, "opt_d.", meta["opt_d"], ck_path)
-        history = list(meta.get("history", []))
-        steps_done = int(meta.get("steps", 0))
-        del ck, tensors
-
-    net_t, disc_t = net, disc
-    if dist.world > 1:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        ids = [dev.index] if dev.type == "cuda" else None
-        net_t = DDP(net, device_ids=ids)
-        disc_t = DDP(disc, device_ids=ids) if gan else None
-
-    from torch.utils.data import DistributedSampler
-
-    sampler = DistributedSampler(range(n_train), num_replicas=dist.world, rank=dist.rank, shuffle=True, seed=seed)
-    per_rank = len(sampler)
-    if per_rank < 2:
-        raise TrainingError(f"region {ctx.region!r}: {n_train} training frames over {dist.world} processes "
-                            f"leave {per_rank} per process; batch norm needs 2")
-    batch = min(cfg.batch_size, per_rank)
-    n_batches = per_rank // batch + (1 if per_rank % batch >= 2 else 0)  # a last batch of 1 breaks batch norm
-    x_all = torch.from_numpy(np.ascontiguousarray(patches)).permute(0, 3, 1, 2)  # (N, 3, H, W) uint8
-    v_all = torch.from_numpy(model.normalise_vertices(verts))  # (N, 3V) float32
-    val_x = val_v = None
-    if ctx.val is not None and dist.is_main:
-        val_x = torch.from_numpy(np.ascontiguousarray(ctx.val["patches"])).permute(0, 3, 1, 2)
-        val_v = torch.from_numpy(model.normalise_vertices(ctx.val["vertices"]))
-
-    n_params = sum(p.numel() for p in net.parameters())
-    if dist.is_main:
-        log.info("training %s/%s: plugin %s, preset %s, %d parameters, %d frames (%d val), %d epochs of %d "
-                 "steps, batch %d x %d process(es), %s", ctx.head_root, ctx.region, ctx.plugin, preset, n_params,
-                 n_train, 0 if ctx.val is None else len(ctx.val["patches"]), cfg.epochs, n_batches, batch,
-                 dist.world, dev)
-    from tqdm import tqdm
-
-    bar = tqdm(total=cfg.epochs * n_batches, initial=start_epoch * n_batches, desc=f"train {ctx.region}",
-               unit="step", disable=not (ctx.progress and dist.is_main), dynamic_ncols=True, leave=True)
-    t_start = time.perf_counter()
-    steps_run = 0
-    try:
-        for epoch in range(start_epoch, cfg.epochs):
-            _seed_all(seed * 1_000_003 + epoch * 1_009 + dist.rank)
-            sampler.set_epoch(epoch)
-            order = list(sampler)
-            net.train()
-            # The adversarial term may start later (VAEConfig.adversarial_start): reconstruction first.
-            adversarial = gan and epoch >= int(round(cfg.adversarial_start * cfg.epochs))
-            if gan:
-                disc.train()
-            sums = dict.fromkeys(_LOSS_KEYS, 0.0)
-            for b in range(n_batches):
-                idx = torch.as_tensor(order[b * batch : (b + 1) * batch])
-                x = (x_all[idx].to(dev).float() / 255.0).contiguous()
-                v = v_all[idx].to(dev)
-                tex, terms = vae_losses(cfg, net_t, x, v)
-                loss_g = (cfg.texture_weight * terms["texture"] + cfg.geometry_weight * terms["geometry"]
-                          + cfg.kl_weight * terms["kl"])
-                loss_d = None
-                if adversarial:
-                    # Real and fake in separate passes, so batch norm sees the same statistics here
-                    # as in the generator's pass below (a mixed batch lets D tell them apart by that).
-                    loss_d = 0.5 * (_gan_loss(cfg.gan_loss, disc_t(x), True)
-                                    + _gan_loss(cfg.gan_loss, disc_t(tex.detach()), False))
-                    _check_finite(dist, ctx, epoch, b, terms, loss_d, None, start_epoch)
-                    opt_d.zero_grad(set_to_none=True)
-                    loss_d.backward()
-                    opt_d.step()
-                    adv = _gan_loss(cfg.gan_loss, disc_t(tex), True)
-                    terms["adversarial"] = adv
-                    loss_g = loss_g + cfg.adversarial_weight * adv
-                _check_finite(dist, ctx, epoch, b, terms, loss_d, loss_g, start_epoch)
-                opt_g.zero_grad(set_to_none=True)
-                loss_g.backward()
-                opt_g.step()
-                if adversarial:
-                    opt_d.zero_grad(set_to_none=True)  # the generator's pass left gradients in D
-                now = {"total": loss_g, "discriminator": loss_d, **terms}
-                vals = {k: float(now[k].detach()) if now.get(k) is not None else 0.0 for k in _LOSS_KEYS}
-                for k in _LOSS_KEYS:
-                    sums[k] += vals[k]
-                steps_run += 1
-                bar.update(1)
-                bar.set_postfix(ep=f"{epoch + 1}/{cfg.epochs}", tex=f"{vals['texture']:.4f}",
-                                geo=f"{vals['geometry']:.4f}", kl=f"{vals['kl']:.2f}",
-                                adv=f"{vals['adversarial']:.3f}", d=f"{vals['discriminator']:.3f}", refresh=False)
-            means = dist.mean([sums[k] / n_batches for k in _LOSS_KEYS])
-            record = {"epoch": epoch + 1, **{k: m for k, m in zip(_LOSS_KEYS, means, strict=True)}}
-            steps_done += n_batches
-            if dist.is_main:
-                if val_x is not None:
-                    record.update(_val_losses(cfg, net, val_x, val_v, dev))
-                history.append(record)
-                save_checkpoint(ck_path, _checkpoint_tensors(model, net, disc, opt_g, opt_d), {
-                    "format": CHECKPOINT_FORMAT, "plugin": ctx.plugin, "region": ctx.region, "preset": preset,
-                    "config": cfg.to_dict(), "patch_shape": list(model.patch_shape),
-                    "vertex_count": model.vertex_count, "vertex_std": model.vertex_std, "seed": seed,
-                    "epoch": epoch + 1, "steps": steps_done, "world_size": dist.world, "history": history,
-                    "opt_g": _optimizer_groups(opt_g), **({"opt_d": _optimizer_groups(opt_d)} if gan else {}),
-                })
-                log.debug("epoch %d: %s", epoch + 1, record)
-            dist.barrier()
-    finally:
-        bar.close()
-    seconds = time.perf_counter() - t_start
-
-    summary: dict[str, Any] = {}
-    if dist.is_main:
-        net.eval()
-        model.fit_whitening(patches, verts)
-        model.to("cpu")
-        path = _write_region(ctx, model)
-        png = _plot_history(history, path / LOSS_PNG, f"{ctx.region} ({ctx.plugin}, preset {preset})")
-        mpu = ctx.head.spec.metres_per_unit
-        summary = {
-            "region": ctx.region, "plugin": ctx.plugin, "preset": preset, "device": str(dev),
-            "world_size": dist.world, "parameters": n_params, "epochs": cfg.epochs, "epochs_run": cfg.epochs - start_epoch,
-            "resumed_from_epoch": start_epoch, "steps": steps_done, "steps_per_epoch": n_batches, "batch": batch,
-            "seconds": seconds, "seconds_per_step": seconds / steps_run if steps_run else None,
-            "seconds_per_epoch": seconds / (cfg.epochs - start_epoch) if cfg.epochs > start_epoch else None,
-            "train_frames": n_train, "val_frames": 0 if ctx.val is None else len(ctx.val["patches"]),
-            "losses": history[-1] if history else None, "history": history,
-            "metrics": {"train": _metrics(model, ctx.train, mpu), "val": _metrics(model, ctx.val, mpu)},
-            "model": str(path), "head": str(ctx.head_root), "checkpoint": str(ck_path),
-            "loss_png": None if png is None else str(png), "seed": seed,
-        }
-    return summary
-
-
-def _check_finite(dist: _Dist, ctx: _Run, epoch: int, step: int, terms: dict[str, Any], loss_d, loss_g,
-                  start_epoch: int) -> None:
-    """Raise TrainingError (on every process at once) when a loss is NaN or infinite."""
-    import torch
-
-    values = [t for t in (*terms.values(), loss_d, loss_g) if t is not None]
-    ok = bool(torch.isfinite(torch.stack([t.detach().float().reshape(()) for t in values])).all())
-    if dist.world > 1:
-        ok = dist.all_ok(ok)
-    if ok:
-        return
-    parts = ", ".join(f"{k} {float(t.detach()):.4g}" for k, t in terms.items())
-    if loss_d is not None:
-        parts += f", discriminator {float(loss_d.detach()):.4g}"
-    last = ctx.work / CHECKPOINT_FILE
-    kept = (f"the checkpoint of epoch {epoch} at {last} is kept" if epoch > 0 and last.exists()
-            else "no checkpoint was written")
-    raise TrainingError(f"region {ctx.region!r}: the loss is not finite at epoch {epoch + 1}, step {step + 1} "
-                        f"({parts}); stopped: {ctx.model_dir} is untouched and {kept}; try a lower learning "
-                        f"rate or another --seed")
-
-
-def _val_losses(cfg: Any, net, val_x, val_v, dev) -> dict[str, float]:
-    """Validation reconstruction losses through the posterior means (eval mode)."""
-    import torch
-    import torch.nn.functional as F
-
-    net.eval()
-    tex_sum, geo_sum, n = 0.0, 0.0, 0
-    with torch.no_grad():
-        for i in range(0, len(val_x), 16):
-            x = val_x[i : i + 16].to(dev).float() / 255.0
-            v = val_v[i : i + 16].to(dev)
-            tex, geo, _, _ = net(x, v, sample=False)
-            rec = F.l1_loss(tex, x) if cfg.texture_loss == "l1" else F.mse_loss(tex, x)
-            tex_sum += float(rec) * len(x)
-            geo_sum += float(F.mse_loss(geo, v)) * len(x)
-            n += len(x)
-    net.train()
-    return {"val_texture": tex_sum / n, "val_geometry": geo_sum / n}
 
 
 # -- checkpoints ------------------------------------------------------------------------------------------
@@ -650,113 +382,6 @@ def load_checkpoint(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     return tensors, meta
 
 
-def _np(t) -> np.ndarray:
-    a = t.detach().cpu().numpy()
-    return a.reshape(a.shape or (1,))
-
-
-def _checkpoint_tensors(model, net, disc, opt_g, opt_d) -> dict[str, np.ndarray]:
-    out = {f"net.{k}": _np(v) for k, v in net.state_dict().items()}
-    out["norm.vertex_mean"] = model.vertex_mean
-    for prefix, opt in (("opt_g.", opt_g), ("opt_d.", opt_d)):
-        if opt is None:
-            continue
-        for idx, state in opt.state_dict()["state"].items():
-            for key, value in state.items():
-                out[f"{prefix}{idx}.{key}"] = _np(value)
-    if disc is not None:
-        out.update({f"disc.{k}": _np(v) for k, v in disc.state_dict().items()})
-    return out
-
-
-def _optimizer_groups(opt) -> list[dict[str, Any]]:
-    groups = opt.state_dict()["param_groups"]
-    return json.loads(json.dumps(groups, default=lambda o: list(o) if isinstance(o, tuple) else str(o)))
-
-
-def _load_module(module, tensors: dict[str, np.ndarray], prefix: str, path: Path) -> None:
-    import torch
-
-    state = module.state_dict()
-    new = {}
-    for key, ref in state.items():
-        name = prefix + key
-        if name not in tensors:
-            raise TrainingError(f"{path}: tensor {name} is missing; the checkpoint is from another network")
-        arr = tensors[name]
-        if ref.ndim == 0 and arr.shape == (1,):
-            arr = arr.reshape(())
-        if tuple(arr.shape) != tuple(ref.shape):
-            raise TrainingError(f"{path}: tensor {name} has shape {tuple(arr.shape)}, the network expects "
-                                f"{tuple(ref.shape)}; the checkpoint is from another network")
-        new[key] = torch.from_numpy(np.array(arr)).to(ref.dtype)
-    module.load_state_dict(new)
-
-
-def _load_optimizer(opt, tensors: dict[str, np.ndarray], prefix: str, groups: list[dict[str, Any]],
-                    path: Path) -> None:
-    import torch
-
-    params = [p for g in opt.param_groups for p in g["params"]]
-    state: dict[int, dict[str, Any]] = {}
-    for name, arr in tensors.items():
-        if not name.startswith(prefix):
-            continue
-        idx, key = name[len(prefix) :].split(".", 1)
-        i = int(idx)
-        if i >= len(params):
-            raise TrainingError(f"{path}: tensor {name} refers to parameter {i} of {len(params)}")
-        t = torch.from_numpy(np.array(arr))
-        if key == "step":
-            t = t.reshape(())
-        elif tuple(t.shape) != tuple(params[i].shape):
-            raise TrainingError(f"{path}: tensor {name} has shape {tuple(t.shape)}, the parameter "
-                                f"{tuple(params[i].shape)}; the checkpoint is from another network")
-        state.setdefault(i, {})[key] = t
-    try:
-        fixed = [{**g, "betas": tuple(g["betas"])} if "betas" in g else g for g in groups]
-        opt.load_state_dict({"state": state, "param_groups": fixed})
-    except (ValueError, KeyError, TypeError) as exc:
-        raise TrainingError(f"{path}: optimiser state does not fit ({exc})") from None
-
-
-# -- loss curves --------------------------------------------------------------------------------------------
-def _plot_history(history: list[dict[str, float]], path: Path, title: str) -> Path | None:
-    """Per-epoch losses as a PNG (matplotlib, Agg); None when matplotlib is not installed."""
-    if not history:
-        return None
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg", force=True)
-        import matplotlib.pyplot as plt
-    except ImportError:
-        log.warning("matplotlib is not installed: no loss curve written (pip install matplotlib)")
-        return None
-    epochs = [h["epoch"] for h in history]
-    panels = [("reconstruction", ("texture", "val_texture", "geometry", "val_geometry")),
-              ("regularisers", ("kl",)), ("adversarial", ("adversarial", "discriminator"))]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for ax, (name, keys) in zip(axes, panels, strict=True):
-        for key in keys:
-            ys = [h.get(key) for h in history]
-            if all(y is not None for y in ys):
-                ax.plot(epochs, ys, label=key, ls="--" if key.startswith("val_") else "-")
-        if name == "reconstruction":
-            ax.set_yscale("log")
-        ax.set_title(name)
-        ax.set_xlabel("epoch")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-    fig.suptitle(title)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
-
-
 # -- distributed --------------------------------------------------------------------------------------------
 class _Dist:
     """The process group under torchrun, or a single process; owns the device choice."""
@@ -770,14 +395,17 @@ class _Dist:
 
     @classmethod
     def start(cls, device: str) -> _Dist:
-        import torch
-
+        """Check the device and join the process group; torch is imported only for CUDA or torchrun."""
         if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
             raise TrainingError(f"--device {device}: expected cpu or cuda")
+        world = int(os.environ.get("WORLD_SIZE", "1") or 1)
+        if device == "cpu" and world <= 1:
+            return cls(1, 0, device, False)  # a numpy-only plugin trains without torch
+        import torch
+
         if device.startswith("cuda") and not torch.cuda.is_available():
             build = "a CPU-only build" if torch.version.cuda is None else f"built for CUDA {torch.version.cuda}"
             raise TrainingError(f"--device {device}: no CUDA device is available (torch {torch.__version__}, {build})")
-        world = int(os.environ.get("WORLD_SIZE", "1") or 1)
         if world <= 1:
             return cls(1, 0, device, False)
         import torch.distributed as tdist
@@ -830,4 +458,4 @@ class _Dist:
             self._created = False
 
 
-__all__ = ["TrainingError", "load_checkpoint", "save_checkpoint", "train_region", "vae_losses"]
+__all__ = ["CHECKPOINT_FILE", "TRAIN_DIR", "TrainingError", "load_checkpoint", "save_checkpoint", "train_region"]

@@ -259,8 +259,6 @@ def quality(head_dir: Path, grid_cells: int, device: str, samples: int = 16, cac
     Also the time of each decode variant (batch 1, median of a few), so every idea has its speed and its
     error side by side.
     """
-    import torch
-
     from facerig.compose.compositor import BlendOptions, Compositor
     from facerig.compose.decodecache import grid_error
     from facerig.compose.pipeline import DecodeOptions, grid_for
@@ -274,15 +272,14 @@ def quality(head_dir: Path, grid_cells: int, device: str, samples: int = 16, cac
     out: dict[str, Any] = {}
     rng = np.random.default_rng(1)
     for name, model in models.items():
-        if hasattr(model, "to"):
-            model.to(device)
+        model.to(device)
         r: dict[str, Any] = {"patch": list(model.patch_shape)}
         z = rng.uniform(-3, 3, size=(samples, model.latent_dim)).astype(np.float32)
         exact = [model.decode_batch(z[i : i + 1]) for i in range(samples)]
         one = z[:1]
         r["decode_fp32_ms"] = _median_ms(functools.partial(model.decode_batch, one))
-        if hasattr(model, "net") and device == "cpu":
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+        if device == "cpu" and (low := model.reduced_precision(device)) is not None:
+            with low:
                 bf = [model.decode_batch(z[i : i + 1]) for i in range(samples)]
                 r["decode_bf16_ms"] = _median_ms(functools.partial(model.decode_batch, one))
             r["bf16_texture_mae"] = float(np.mean([np.abs(b[0] - e[0]).mean() for b, e in zip(bf, exact, strict=True)]))

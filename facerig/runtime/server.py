@@ -137,7 +137,7 @@ class Server:
 
             torch.set_num_threads(cfg.decode.torch_threads)
         for model in self.models.values():
-            if cfg.decode.device != "cpu" and hasattr(model, "to"):
+            if cfg.decode.device != "cpu":
                 model.to(cfg.decode.device)
 
     def _start_grids(self, wait: bool) -> None:

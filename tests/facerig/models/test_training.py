@@ -1,4 +1,7 @@
-"""``facerig train``: pca and vae into a head folder, checkpoints and --resume, bad input, DDP on gloo."""
+"""``facerig train``, the core: the head folder and its entries, checkpoints and --resume, options a plugin
+does not take, plugins that cannot be trained or return the wrong model, bad input, DDP on gloo.
+
+What every plugin must do under ``facerig train`` is in tests/plugins/test_contract.py."""
 
 from __future__ import annotations
 
@@ -12,52 +15,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import save_file
+from synthetic_dataset import N_TRAIN, ROI, make_dataset
 
 from facerig.errors import FacerigError
 from facerig.models.training import CHECKPOINT_FILE, TRAIN_DIR, TrainingError, load_checkpoint, train_region
-
-TEX = 64
-ROI = (8, 30, 24, 16)  # x, y, w, h: patches are 16 x 24
-N_TRAIN, N_VAL = 16, 4
-
-
-def make_dataset(root: Path, tex: int = TEX, seed: int = 0, shift: float = 0.0, n_val: int = N_VAL) -> Path:
-    """A tiny dataset as facerig prepare writes it: head/, manifest.json, regions/mouth/c0.safetensors."""
-    from facerig.capture.dataset import ClipEntry, FrameEntry, Manifest, RegionEntry, save_arrays
-    from facerig.head import HeadSpec, MeshSpec, TextureSpec, save_head, vertices_in_roi
-
-    grid = 12
-    u, v = np.meshgrid(np.linspace(0, 1, grid), np.linspace(0, 1, grid))
-    uvs = np.stack([u.ravel(), v.ravel()], 1).astype(np.float32)
-    verts = np.stack([(uvs[:, 0] - 0.5) * 100, (uvs[:, 1] - 0.5) * 100, 10 * np.cos(uvs[:, 0] * np.pi)], 1)
-    verts = (verts + shift).astype(np.float32)
-    tris = np.array([(r * grid + c, r * grid + c + 1, (r + 1) * grid + c)
-                     for r in range(grid - 1) for c in range(grid - 1)], np.int32)
-    texture = np.full((tex, tex, 3), 150, np.uint8)
-    save_head(root / "head", HeadSpec(name="tiny", texture=TextureSpec("texture.png", tex, tex),
-                                      mesh=MeshSpec("mesh.safetensors"), metres_per_unit=0.001),
-              texture, verts, tris, uvs)
-    idx = vertices_in_roi(uvs, ROI, tex, tex)
-    rng = np.random.default_rng(seed)
-    n = N_TRAIN + n_val
-    a = np.linspace(0, 1, n)
-    rng.shuffle(a)
-    x, y, w, h = ROI
-    patches = np.full((n, h, w, 3), 180, np.uint8)
-    for i in range(n):
-        rows = 2 + int(a[i] * (h - 4))
-        patches[i, (h - rows) // 2 : (h + rows) // 2, 4:-4] = 30
-    patches = np.clip(patches + rng.integers(-12, 13, patches.shape), 0, 255).astype(np.uint8)
-    region_verts = verts[idx][None] + a[:, None, None] * np.float32([0, -3, 0])
-    region_verts = region_verts + rng.normal(scale=0.05, size=region_verts.shape)
-    save_arrays(root / "regions" / "mouth" / "c0.safetensors", {
-        "patches": patches, "vertices": region_verts.astype(np.float32), "frame": np.arange(n, dtype=np.int32)})
-    Manifest(texture_size=tex, regions=[RegionEntry("mouth", list(ROI), idx.tolist())],
-             clips=[ClipEntry("c0", "c0.mp4", 25.0, 64, 64, n)],
-             frames=[FrameEntry("c0", i, i / 25, True, "train" if i < N_TRAIN else "val") for i in range(n)],
-             ).save(root)
-    return root
+from facerig.region_model import RegionModel
 
 
 @pytest.fixture(scope="module")
@@ -113,11 +76,7 @@ def test_vae_tiny_training_learns_and_writes_the_head(dataset, tmp_path):
     assert (model_dir / "loss.png").read_bytes()[:4] == b"\x89PNG"
     model = VAERegionModel.load(model_dir)
     assert model.patch_shape == (ROI[3], ROI[2])
-    from facerig.capture.dataset import load_region_frames
-
-    train = load_region_frames(dataset, "mouth", "train")
-    z = model.encode_batch(train["patches"], train["vertices"])
-    np.testing.assert_allclose(np.cov(z, rowvar=False, bias=True), np.eye(2), atol=1e-3)
+    assert summary["loss_png"] == str(model_dir / "loss.png") and summary["latent_dim"] == 2
     assert load_checkpoint(head / TRAIN_DIR / "mouth" / CHECKPOINT_FILE)[1]["epoch"] == 8
 
 
@@ -129,18 +88,14 @@ def test_no_val_frames(tmp_path):
 
 
 def test_resume_continues_the_epoch_count_exactly(dataset, tmp_path):
-    a, b = tmp_path / "a", tmp_path / "b"
-    train_tiny(dataset, a, epochs=3, seed=5)
+    b = tmp_path / "b"
     first = train_tiny(dataset, b, epochs=2, seed=5)
     assert first["epochs_run"] == 2
     resumed = train_tiny(dataset, b, epochs=3, resume=True, preset=None)
     assert resumed["resumed_from_epoch"] == 2 and resumed["epochs_run"] == 1 and resumed["seed"] == 5
     assert [h["epoch"] for h in resumed["history"]] == [1, 2, 3]
     assert resumed["steps"] == 3 * (N_TRAIN // 4)
-    ta = load_file(str(a / "regions" / "mouth" / "model.safetensors"))
-    tb = load_file(str(b / "regions" / "mouth" / "model.safetensors"))
-    for key in ta:
-        np.testing.assert_allclose(ta[key], tb[key], rtol=1e-5, atol=1e-6, err_msg=key)
+    assert load_checkpoint(b / TRAIN_DIR / "mouth" / CHECKPOINT_FILE)[1]["steps"] == resumed["steps"]
     with pytest.raises(TrainingError, match="preset 'tiny', not 'cpu'"):
         train_tiny(dataset, b, epochs=4, resume=True, preset="cpu")
     with pytest.raises(TrainingError, match="3 epochs already, more than --epochs 2"):
@@ -177,7 +132,7 @@ def test_bad_checkpoints_are_clear_errors_and_overwrite_nothing(dataset, tmp_pat
 
 
 def test_nan_loss_stops_with_a_clear_error(dataset, tmp_path, monkeypatch):
-    import facerig.models.training as training
+    import facerig_plugins.vae_training as training
 
     head = tmp_path / "head"
     train_tiny(dataset, head, epochs=1)
@@ -233,6 +188,62 @@ def test_unknown_preset_is_refused_before_anything_is_written(dataset, tmp_path)
     with pytest.raises(TrainingError, match="--preset: no vae preset 'huge'"):
         train_tiny(dataset, tmp_path / "head", preset="huge")
     assert not (tmp_path / "head").exists()
+
+
+class _Frozen(RegionModel):
+    """A region model without the training hook."""
+
+    plugin_name = "frozen"
+
+    def decode_batch(self, z):
+        raise AssertionError("not used")
+
+    def encode(self, patch, vertices):
+        raise AssertionError("not used")
+
+    def _config(self):
+        return {}
+
+    def _tensors(self):
+        return {}
+
+    @classmethod
+    def _from_saved(cls, config, tensors):
+        return cls()
+
+
+def test_a_plugin_without_the_training_hook_is_refused_before_anything_is_written(dataset, tmp_path):
+    assert not _Frozen.is_trainable()
+    with pytest.raises(TrainingError, match="plugin 'frozen' cannot be trained: .*_Frozen does not implement "
+                                            "RegionModel.from_training"):
+        train_region(dataset, "mouth", _Frozen, tmp_path / "head", progress=False)
+    assert not (tmp_path / "head").exists()
+    with pytest.raises(TrainingError, match="plugin 'frozen' cannot be trained"):
+        _Frozen.from_training(None, None)  # the base class's default says the same
+
+
+def test_options_a_plugin_does_not_take_are_warned_about_and_ignored(dataset, tmp_path, caplog):
+    from facerig_plugins.pca import PCARegionModel
+
+    assert PCARegionModel.presets == () and not PCARegionModel.trains_in_epochs
+    with caplog.at_level("WARNING", logger="facerig.models.training"):
+        summary = train_region(dataset, "mouth", "pca", tmp_path / "head", preset="cpu", epochs=3, progress=False)
+    assert "plugin pca is fitted in one step: --preset and --epochs do not apply" in caplog.text
+    assert summary["latent_dim"] == N_TRAIN - 1 and "preset" not in summary
+
+
+def test_a_model_that_does_not_fit_the_region_is_not_written(dataset, tmp_path):
+    from facerig_plugins.pca import PCARegionModel
+
+    class Cropping(PCARegionModel):
+        @classmethod
+        def from_training(cls, data, ctx):
+            return cls.fit(data.float_patches()[:, 1:], data.vertices, latent_dim=2)
+
+    head = tmp_path / "head"
+    with pytest.raises(TrainingError, match=r"the model's patch \(15, 24\) .* do not match the region's \(16, 24\)"):
+        train_region(dataset, "mouth", Cropping, head, progress=False)
+    assert not (head / "regions" / "mouth").exists()
 
 
 def test_cli_parser_and_run(dataset, tmp_path, capsys):
