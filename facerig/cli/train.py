@@ -16,10 +16,12 @@ DESCRIPTION = (
     "Train region NAME of DATASET (written by facerig prepare) with region plugin PLUGIN and write it into "
     "the head folder HEAD (created from DATASET/head/ when missing): HEAD/regions/NAME/ (config.json + "
     "model.safetensors, atomically) and NAME's entry in HEAD/head.toml; other regions are left as they are. "
-    "pca is fitted in one step (20 components, as the paper's baseline); vae trains the paper's network "
-    "with a checkpoint after every epoch in HEAD/.train/NAME/ (--resume continues it) and a loss curve in "
-    "HEAD/regions/NAME/loss.png. Without --preset: 'cpu' on the CPU (about 30 minutes per region on 2 "
-    "cores), 'paper' on CUDA (the paper's settings: ~9.6 M parameters, batch 4, 100 epochs). "
+    "Any installed region plugin that implements the training hook (RegionModel.from_training) can be "
+    "trained. pca and gplvm are fitted in one step (pca: 20 components, as the paper's baseline; --preset, "
+    "--epochs and --resume do not apply); vae trains the paper's network with a checkpoint after every "
+    "epoch in HEAD/.train/NAME/ (--resume continues it) and a loss curve in HEAD/regions/NAME/loss.png. "
+    "vae without --preset: 'cpu' on the CPU (about 30 minutes per region on 2 cores), 'paper' on CUDA (the "
+    "paper's settings: ~9.6 M parameters, batch 4, 100 epochs). "
     "For several GPUs or nodes, launch it with torchrun: torchrun --nproc_per_node N -m facerig train ..."
 )
 
@@ -39,14 +41,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("train", help=HELP, description=DESCRIPTION)
     p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset folder written by facerig prepare")
     p.add_argument("--region", required=True, metavar="NAME", help="region to train (e.g. eyes, mouth)")
-    p.add_argument("--model", required=True, metavar="PLUGIN", help="region model plugin (vae, pca, ...)")
+    p.add_argument("--model", required=True, metavar="PLUGIN", help="region model plugin (vae, pca, gplvm, ...)")
     p.add_argument("--out", required=True, type=Path, metavar="HEAD", help="head folder to write into")
     p.add_argument("--preset", metavar="NAME",
-                   help="training preset of the plugin (vae: paper, cpu, tiny); default cpu on CPU, paper on CUDA")
-    p.add_argument("--epochs", type=positive_int, metavar="N", help="override the preset's number of epochs")
+                   help="training preset of the plugin (vae: paper, cpu, tiny; default cpu on CPU, paper on CUDA); "
+                        "plugins without presets ignore it with a warning")
+    p.add_argument("--epochs", type=positive_int, metavar="N",
+                   help="override the preset's number of epochs (plugins trained in epochs)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where to train (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue from HEAD/.train/NAME/checkpoint.safetensors")
-    p.add_argument("--seed", type=_seed, metavar="N", help="random seed (default 0, or the checkpoint's)")
+    p.add_argument("--seed", type=_seed, metavar="N", help="random seed (vae: default 0, or the checkpoint's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the run's summary as JSON")
     p.set_defaults(func=run)
