@@ -1,10 +1,12 @@
 """End to end over real sockets: `facerig serve` in a subprocess, OSC over UDP on 127.0.0.1, a real EGL
 context, and a real ZeroMQ subscriber (`facerig tap`'s code).  Checks the issue's "done when" items:
 moving a region's latent changes the pixels inside that region and leaves the rest of the face alone;
---frames N exits 0; SIGTERM stops the server quickly and without a traceback."""
+--frames N exits 0; SIGTERM during a latent-grid build cancels the build and exits 0 without a traceback.
+Every wait here is a hang guard (tests/waiting.py), never a speed claim (SPEC §8)."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -14,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from waiting import HANG_GUARD_S
 
 from facerig.geom.projection import look_at, perspective
 from facerig.head import demo_head_path, load_head
@@ -24,12 +27,12 @@ from helpers import free_port
 pytestmark = pytest.mark.gl
 
 
-def start_server(head: Path, *extra: str) -> tuple[subprocess.Popen, int, str]:
+def start_server(head: Path, *extra: str, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, int, str]:
     osc = free_port()
     pub = f"tcp://127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "facerig", "serve", "--head", str(head), "--osc", f"127.0.0.1:{osc}",
            "--zmq-out", pub, "--zmq-in", "none", "--zmq-pull", "none", *extra]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     return proc, osc, pub
 
 
@@ -37,7 +40,7 @@ def stop_server(proc: subprocess.Popen) -> tuple[int, str]:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
     try:
-        _, err = proc.communicate(timeout=10)
+        _, err = proc.communicate(timeout=HANG_GUARD_S)
     except subprocess.TimeoutExpired:
         proc.kill()
         _, err = proc.communicate()
@@ -60,9 +63,9 @@ def frame_after(pub: str, osc: int, address: str, *args: str, frames: int = 12) 
     sock.connect(pub)
     try:
         pixels = None
-        deadline = time.time() + 20
+        hang_guard_deadline = time.monotonic() + HANG_GUARD_S
         got = 0
-        while got < frames and time.time() < deadline:
+        while got < frames and time.monotonic() < hang_guard_deadline:
             if sock.poll(200):
                 msg = stream.decode(sock.recv_multipart())
                 pixels, got = msg.pixels.copy(), got + 1
@@ -100,7 +103,7 @@ def demo_server():
     proc, osc, pub = start_server(head)
     try:
         # First frame: the server must be up and streaming.
-        res = tap(pub, "frame", frames=1, timeout=30)
+        res = tap(pub, "frame", frames=1, timeout=HANG_GUARD_S)
         assert res.frames == 1
         yield load_head(head), osc, pub, proc
     finally:
@@ -143,11 +146,9 @@ def test_bad_osc_is_counted_and_the_server_keeps_serving(demo_server):
             s.sendto(payload, ("127.0.0.1", osc))
     send("/facerig/eyes/xy", ["nan", "1"], to=f"127.0.0.1:{osc}")  # a string where a float goes
     send("/facerig/nose/xy", ["1", "1"], to=f"127.0.0.1:{osc}")
-    reply = send("/facerig/ping", [], to=f"127.0.0.1:{osc}", timeout=2.0)
+    reply = send("/facerig/ping", [], to=f"127.0.0.1:{osc}", timeout=HANG_GUARD_S)
     assert reply is not None and reply[0] == "/facerig/pong"
-    reply = send("/facerig/status", [], to=f"127.0.0.1:{osc}", timeout=2.0)
-    import json
-
+    reply = send("/facerig/status", [], to=f"127.0.0.1:{osc}", timeout=HANG_GUARD_S)
     status = json.loads(reply[1][0])
     assert status["sources"]["osc"]["bad"] >= 5
     assert status["frames"] > 0
@@ -156,25 +157,38 @@ def test_bad_osc_is_counted_and_the_server_keeps_serving(demo_server):
 
 def test_frames_n_exits_zero(tmp_path):
     proc, _, _ = start_server(demo_head_path(), "--frames", "20")
-    out, err = proc.communicate(timeout=60)
+    out, err = proc.communicate(timeout=HANG_GUARD_S)
     assert proc.returncode == 0, err
     assert "Traceback" not in err
     assert "rendered 20 frames" in err
 
 
-def test_sigterm_stops_quickly_without_traceback():
-    proc, _, pub = start_server(demo_head_path())
+def test_sigterm_during_a_grid_build_cancels_it_and_exits_cleanly(tmp_path):
+    """SIGTERM while the first latent grid is still being built: exit 0, no traceback, and the build is
+    cancelled (logged, nothing half-built cached) rather than finished first.  That close() does not wait
+    for a build is checked without a clock in test_pipeline; here the waits are hang guards only."""
+    cache = tmp_path / "cache"  # empty: the demo head's grids are built now
+    config = tmp_path / "serve.toml"
+    config.write_text("[decode]\ngrid_cells = 65  # 4,225 decodes per region: minutes, far past this test\n")
+    proc, osc, pub = start_server(demo_head_path(), "--config", str(config),
+                                  env={**os.environ, "FACERIG_CACHE": str(cache)})
     try:
-        assert tap(pub, "frame", frames=2, timeout=30).frames == 2
-        t0 = time.monotonic()
+        assert tap(pub, "frame", frames=2, timeout=HANG_GUARD_S).frames == 2
+        reply = send("/facerig/status", [], to=f"127.0.0.1:{osc}", timeout=HANG_GUARD_S)
+        assert reply is not None and reply[0] == "/facerig/status"
+        decode = json.loads(reply[1][0])["decode"]
+        assert "exact" in decode.values(), decode  # a region is still decoded exactly: its grid is building
         proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=10)
-        elapsed = time.monotonic() - t0
+        try:
+            proc.wait(timeout=HANG_GUARD_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"hang guard: facerig serve was still running {HANG_GUARD_S:.0f} s after SIGTERM")
     finally:
         code, err = stop_server(proc)
     assert code == 0, err
     assert "Traceback" not in err
-    assert elapsed < 1.0, f"shutdown took {elapsed:.2f} s"
+    assert "latent grid build cancelled" in err, err
+    assert not list(cache.glob("grids/*.safetensors"))  # nothing half-built was cached
 
 
 def test_bad_flags_are_one_line_errors(tmp_path):
