@@ -10,6 +10,7 @@ from __future__ import annotations
 import collections
 import logging
 import threading
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -75,6 +76,9 @@ class Sink(ABC):
         self.dropped = 0  # frames dropped from the queue because the sink fell behind
         self.sent = 0
         self.send_dropped = 0  # frames the transport itself refused (e.g. a subscriber at its HWM)
+        # How long each of the last sends took (ms), through the transport's own send call: the cost of
+        # publishing, which runs here, beside the render loop (``facerig bench`` reports it as publish_ms).
+        self.send_ms: collections.deque[float] = collections.deque(maxlen=1000)
 
     @abstractmethod
     def _open(self) -> None:
@@ -115,7 +119,11 @@ class Sink(ABC):
             try:
                 if frame is None:
                     self._idle()
-                elif self._send(frame):
+                    continue
+                t0 = time.perf_counter()
+                ok = self._send(frame)
+                self.send_ms.append((time.perf_counter() - t0) * 1e3)
+                if ok:
                     self.sent += 1
                 else:
                     self.send_dropped += 1

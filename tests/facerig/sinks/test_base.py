@@ -4,6 +4,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from waiting import returns, wait_for
 
 from facerig.sinks.base import Frame, Sink, Topology
@@ -67,3 +68,31 @@ def test_a_failing_send_is_counted_not_fatal():
     assert wait_for(lambda: sink.send_dropped >= 2)
     assert sink.send_dropped == 2  # the worker survived the first failure
     sink.stop()
+
+
+def test_each_send_is_timed_through_the_transports_own_call(monkeypatch):
+    """``send_ms`` (the bench's publish_ms) spans ``_send``, whatever the transport does inside it."""
+    import types
+
+    from facerig.sinks import base
+
+    clock = [100.0]
+    monkeypatch.setattr(base, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
+
+    class TimedSink(SlowSink):
+        def _send(self, frame):
+            clock[0] += 0.007 if frame.seq == 0 else 0.003  # the transport's send takes 7 ms, then 3 ms
+            self.got.append(frame.seq)
+            return frame.seq == 0  # the second is refused by the transport: still timed
+
+    sink = TimedSink("x", Topology(np.zeros((1, 3), np.int32), np.zeros((1, 2), np.float32)))
+    sink.start()
+    try:
+        sink.put(frame(0))
+        assert wait_for(lambda: sink.got == [0])
+        sink.put(frame(1))
+        assert wait_for(lambda: len(sink.send_ms) == 2)
+    finally:
+        sink.stop()
+    assert list(sink.send_ms) == pytest.approx([7.0, 3.0])
+    assert sink.sent == 1 and sink.send_dropped == 1
