@@ -39,6 +39,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace, registry=None) -> int:
+    from facerig.capture.facemesh import require_capture
+
+    require_capture()  # before the models load and a progress bar starts
     from facerig.models.encode import encode_video, track_format
 
     track_format(args.out)  # refuse a bad extension before any work

@@ -24,6 +24,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    from facerig.capture.facemesh import require_capture
+
+    require_capture()  # a missing capture dependency is one line before any work
     from facerig.capture.prepare import run_cli
 
     return run_cli(args.videos, args.out, args.rig, args.regions, args.texture_size, args.max_frames)

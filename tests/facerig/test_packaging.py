@@ -119,8 +119,6 @@ def test_encode_without_pyav_says_what_to_run(tiny_clip, tmp_path):
     assert_one_line(res, "encode", "av")
 
 
-@pytest.mark.xfail(strict=True, reason="prepare logs each unreadable clip before its own error line; it needs "
-                                       "facerig.capture.facemesh.require_capture() before the work starts")
 def test_prepare_without_pyav_says_what_to_run(tiny_clip, tmp_path):
     res = run_without("av", "prepare", str(tiny_clip), "--out", str(tmp_path / "ds"))
     assert_one_line(res, "prepare", "av")
