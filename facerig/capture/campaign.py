@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from facerig.capture.prepare import PrepareOptions, prepare
+from facerig.capture.prepare import PrepareOptions, PrepareRun
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,8 +30,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     rows = []
     for clip in clips:
-        report = prepare([clip], args.out / clip.stem, options=PrepareOptions(texture_size=args.texture_size),
-                         progress=False)
+        options = PrepareOptions(texture_size=args.texture_size)
+        report = PrepareRun([clip], args.out / clip.stem, options=options, progress=False).run()
         share = report["frames_tracked"] / max(report["frames_total"], 1)
         rows.append({"clip": clip.name, "frames": report["frames_total"], "tracked": report["frames_tracked"],
                      "tracked_share": round(share, 4), "landmark_rmse_px": report["landmark_rmse_px"],

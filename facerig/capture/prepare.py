@@ -1,16 +1,23 @@
 """``facerig prepare``: videos of one performer -> a tracked, textured head and region datasets.
 
-Stages, each cached under ``DATASET/work`` so an interrupted run resumes where it stopped:
+:class:`PrepareRun` holds one run; one method per stage, each cached under ``DATASET/work`` so an
+interrupted run resumes where it stopped:
 
-1. landmarks: FaceMesh per frame of every clip (frames without a face are flagged, not dropped silently);
-2. registration (paper §4.2): the template is fitted to the first clip's first face (similarity, the
-   template's basis, Laplacian-regularised offsets), then to key frames chosen for diversity (rigid +
-   offsets); a 20-mode PCA deformation model is built from those registered shapes;
-3. tracking (paper §4.4): per frame pose and deformation coefficients from landmarks and intensity,
-   warm-started; frames that fail are flagged and left out;
-4. textures (paper §4.3, one camera): a static texture from many frames, and per tracked frame the
-   region patches unwrapped through that frame's tracked mesh;
-5. the dataset: manifest, per-region arrays, report.json and figures.
+1. clips and landmarks (:meth:`~PrepareRun.read_clips`, :meth:`~PrepareRun.detect_landmarks`,
+   :meth:`~PrepareRun.choose_clips`): FaceMesh per frame of every clip (frames without a face are
+   flagged, not dropped silently);
+2. registration (:meth:`~PrepareRun.register`, paper §4.2): the template is fitted to the first clip's
+   first face (similarity, the template's basis, Laplacian-regularised offsets), then to key frames
+   chosen for diversity (rigid + offsets); a 20-mode PCA deformation model is built from those shapes;
+3. tracking (:meth:`~PrepareRun.track`, paper §4.4): per frame pose and deformation coefficients from
+   landmarks and intensity, warm-started; frames that fail are flagged and left out;
+4. textures (paper §4.3), one camera (:meth:`~PrepareRun.static_texture`,
+   :meth:`~PrepareRun.region_patches`): a static texture from many frames, and per tracked frame the
+   region patches unwrapped through that frame's tracked mesh; or, with a rig, every camera
+   (:meth:`~PrepareRun.multiview_textures`): graph-cut camera choice per triangle and Poisson seams,
+   resumable window by window;
+5. the dataset (:meth:`~PrepareRun.write_dataset`, then :func:`write_figures`): manifest, report.json and
+   figures, the same writer for both texture paths.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -71,6 +79,7 @@ class PrepareOptions:
     static_frames: int = 60  # frames averaged into the static texture
     max_rmse_fraction: float = 0.04  # tracking fails above this landmark RMSE, as a share of face size
     max_frames: int | None = None  # per clip, for quick runs
+    texture_window: int = 25  # multi-view: tracked frames per graph cut (the temporal term acts within one)
 
 
 def load_regions(path: Path | None) -> RegionsConfig:
@@ -103,6 +112,15 @@ class _Work:
         self.state[key] = signature
         ds.atomic_write_text(self.state_path, json.dumps(self.state, indent=1))
 
+    @staticmethod
+    def save_npz(path: Path, **arrays: np.ndarray) -> None:
+        """An .npz written atomically: an interrupted write never leaves a cache that loads truncated."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+
 
 def _signature(*parts) -> str:
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -111,6 +129,11 @@ def _signature(*parts) -> str:
 def _clip_signature(info: ClipInfo) -> list:
     st = info.path.stat()
     return [str(info.path.resolve()), st.st_size, int(st.st_mtime)]
+
+
+def _camera_signature(camera: PinholeCamera) -> list:
+    c = camera
+    return [c.width, c.height, c.fx, c.fy, c.cx, c.cy, c.extrinsics.tolist()]
 
 
 def clip_name(path: Path, taken: set[str]) -> str:
@@ -181,108 +204,172 @@ def _tqdm_progress(it, total=None, desc=""):
 
 
 # -- the pipeline ----------------------------------------------------------------------------------------
-def prepare(
-    videos: Sequence[str | Path],
-    out: str | Path,
-    regions_file: Path | None = None,
-    rig_file: Path | None = None,
-    options: PrepareOptions = PrepareOptions(),
-    template: Template | None = None,
-    progress: bool = True,
-) -> dict:
-    """Run (or resume) the capture pipeline; returns the report written to ``out/report.json``."""
-    from facerig.capture.geometry import EXPRESSION_WEIGHTS, DeformationModel, register
-    from facerig.capture.tracking import FaceTracker
-    from facerig.geom.mesh import vertex_normals
+class PrepareRun:
+    """One run (or resumption) of the capture pipeline into one dataset folder.
 
-    started = time.time()
-    rig = None
-    if rig_file is not None:
-        from facerig.capture.rig import load_rig
+    The constructor resolves and checks the inputs (rig, regions, template, texture layout) before any
+    work; :meth:`run` calls the stages in order.  Each stage reads what the earlier ones left on the run
+    and caches its own output under ``work/`` with a signature of its inputs, so a stage whose signature
+    and files are current is loaded instead of redone.  The single- and multi-view paths differ only in
+    their texture stages; :meth:`write_dataset` writes the manifest and report for both.
+    """
 
-        rig = load_rig(rig_file)
-        if len(rig) != len(videos):
-            raise FacerigError(f"--rig {rig_file}: {len(rig)} cameras but {len(videos)} videos; a multi-view take "
-                               f"is one video per camera, in the rig's order")
-    bar = _tqdm_progress if progress else _no_progress
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    work = _Work(out)
-    template = template or Template.default()
-    regions_cfg = load_regions(regions_file)
-    size = options.texture_size
-    rois = scaled_rois(regions_cfg, size)
-    uvmap = UVMap.build(template.triangles, template.uvs, size)
-    region_vertices = {}
-    for name, roi in rois.items():
-        idx = vertices_in_roi(template.uvs, roi, size, size)
-        if len(idx) == 0:
-            raise FacerigError(f"{regions_file or DEFAULT_REGIONS}: region {name!r} roi {list(roi)} holds no vertex")
-        region_vertices[name] = idx
+    def __init__(
+        self,
+        videos: Sequence[str | Path],
+        out: str | Path,
+        regions_file: Path | None = None,
+        rig_file: Path | None = None,
+        options: PrepareOptions = PrepareOptions(),
+        template: Template | None = None,
+        progress: bool = True,
+    ) -> None:
+        self.started = time.time()
+        self.videos = list(videos)
+        self.options = options
+        if options.texture_window < 1:
+            raise FacerigError(f"texture_window: must be at least 1, got {options.texture_window}")
+        self.rig: list[PinholeCamera] | None = None
+        if rig_file is not None:
+            from facerig.capture.rig import load_rig
+
+            self.rig = load_rig(rig_file)
+            if len(self.rig) != len(self.videos):
+                raise FacerigError(f"--rig {rig_file}: {len(self.rig)} cameras but {len(self.videos)} "
+                                   f"videos; a multi-view take is one video per camera, in the rig's order")
+        self.bar = _tqdm_progress if progress else _no_progress
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.head_dir = self.out / "head"
+        self.work = _Work(self.out)
+        self.template = template or Template.default()
+        regions_cfg = load_regions(regions_file)
+        self.size = options.texture_size
+        self.rois = scaled_rois(regions_cfg, self.size)
+        self.uvmap = UVMap.build(self.template.triangles, self.template.uvs, self.size)
+        self.region_vertices: dict[str, np.ndarray] = {}
+        for name, roi in self.rois.items():
+            idx = vertices_in_roi(self.template.uvs, roi, self.size, self.size)
+            if len(idx) == 0:
+                raise FacerigError(f"{regions_file or DEFAULT_REGIONS}: region {name!r} roi {list(roi)} "
+                                   f"holds no vertex")
+            self.region_vertices[name] = idx
+        # Filled in by the stages, in this order.
+        self.infos: list[ClipInfo] = []  # readable clips
+        self.names: list[str] = []  # their dataset names
+        self.problems: list[str] = []  # one line per clip left out, for the report
+        self.landmarks: dict[str, np.ndarray] = {}
+        self.found: dict[str, np.ndarray] = {}
+        self.usable: list[tuple[ClipInfo, str]] = []  # the clips the dataset is made of
+        self.views: list[ClipInfo] = []  # multi-view: every camera's clip, in the rig's order
+        self.deformation = None
+        self.neutral: np.ndarray | None = None
+        self.tracks: dict[str, dict[str, np.ndarray]] = {}
+        self.static: np.ndarray | None = None  # single view: the static texture
+        self.camera_switches = 0  # multi-view: the temporal term summed over the take
+        self.manifest: ds.Manifest | None = None
+
+    def run(self) -> dict:
+        """Every stage in order; returns the report written to ``out/report.json``."""
+        self.read_clips()
+        self.detect_landmarks()
+        self.choose_clips()
+        self.register()
+        self.track()
+        if self.rig is None:
+            self.static_texture()
+            self.region_patches()
+        else:
+            self.multiview_textures()
+        report = self.write_dataset()
+        write_figures(self.out, self.manifest, self.tracks, self.usable)
+        return report
+
+    def tracking_camera(self, info: ClipInfo) -> PinholeCamera:
+        """The camera tracking works in: the rig's reference camera without its extrinsics, else one with
+        the assumed field of view."""
+        if self.rig is None:
+            return PinholeCamera.from_fov(info.width, info.height, self.options.fov_y_deg)
+        c = self.rig[0]
+        return PinholeCamera(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
+
+    def region_files(self, clip: str) -> list[Path]:
+        return [self.out / "regions" / r / f"{clip}.safetensors" for r in self.rois]
 
     # 1. clips and landmarks ------------------------------------------------------------------------------
-    infos: list[ClipInfo] = []
-    names: list[str] = []
-    taken: set[str] = set()
-    problems: list[str] = []
-    for v in videos:
-        try:
-            infos.append(probe(v))
-            names.append(clip_name(Path(v), taken))
-        except FacerigError as exc:
-            problems.append(str(exc))
-            log.error("%s (skipped)", exc)
-    if not infos:
-        raise FacerigError("no readable video: " + "; ".join(problems))
-    landmarks: dict[str, np.ndarray] = {}
-    found: dict[str, np.ndarray] = {}
-    for info, name in zip(infos, names, strict=True):
-        cache = work.root / f"landmarks_{name}.npz"
-        sig = _signature(_clip_signature(info), options.max_frames)
-        if work.fresh(f"landmarks/{name}", sig, cache):
-            with np.load(cache, allow_pickle=False) as z:
-                landmarks[name], found[name] = z["landmarks"], z["found"]
-        else:
-            lm, ok = detect_landmarks(info, options.max_frames, bar)
-            np.savez(cache, landmarks=lm, found=ok)
-            work.done(f"landmarks/{name}", sig)
-            landmarks[name], found[name] = lm, ok
-        if not found[name].any():
-            problems.append(f"{info.path}: no face found in any frame")
-            log.error("%s: no face found in any frame (skipped)", info.path)
-        else:
-            gaps = int((~found[name]).sum())
-            if gaps:
-                log.warning("%s: no face in %d of %d frames (flagged, left out)", info.path, gaps, len(found[name]))
-    usable = [(i, n) for i, n in zip(infos, names, strict=True) if found[n].any()]
-    views: list[ClipInfo] = []
-    if rig is not None:
-        # A synchronised take: the first camera's video is tracked, every camera contributes texture.
-        if len(infos) != len(rig):
-            raise FacerigError("--rig: every video of the take must be readable: " + "; ".join(problems))
-        for info, cam in zip(infos, rig, strict=True):
-            if (info.width, info.height) != (cam.width, cam.height):
-                raise FacerigError(f"--rig: {info.path} is {info.width}x{info.height}, its camera says "
-                                   f"{cam.width}x{cam.height}")
-        views = infos
-        usable = [(i, n) for i, n in usable if i is infos[0]]
-        if not usable:
-            raise FacerigError(f"no face found in the reference view {infos[0].path}")
-    if not usable:
-        raise FacerigError("no face found in any video: " + "; ".join(problems))
+    def read_clips(self) -> None:
+        """Probe every video; unreadable ones become problems (and an error when none is left)."""
+        taken: set[str] = set()
+        for v in self.videos:
+            try:
+                self.infos.append(probe(v))
+                self.names.append(clip_name(Path(v), taken))
+            except FacerigError as exc:
+                self.problems.append(str(exc))
+                log.error("%s (skipped)", exc)
+        if not self.infos:
+            raise FacerigError("no readable video: " + "; ".join(self.problems))
+
+    def detect_landmarks(self) -> None:
+        """FaceMesh on every frame of every clip, cached per clip."""
+        for info, name in zip(self.infos, self.names, strict=True):
+            cache = self.work.root / f"landmarks_{name}.npz"
+            sig = _signature(_clip_signature(info), self.options.max_frames)
+            if self.work.fresh(f"landmarks/{name}", sig, cache):
+                with np.load(cache, allow_pickle=False) as z:
+                    self.landmarks[name], self.found[name] = z["landmarks"], z["found"]
+            else:
+                lm, ok = detect_landmarks(info, self.options.max_frames, self.bar)
+                self.work.save_npz(cache, landmarks=lm, found=ok)
+                self.work.done(f"landmarks/{name}", sig)
+                self.landmarks[name], self.found[name] = lm, ok
+
+    def choose_clips(self) -> None:
+        """The clips with a face; with a rig, the reference view (every view must be readable and sized
+        as its camera says)."""
+        for info, name in zip(self.infos, self.names, strict=True):
+            if not self.found[name].any():
+                self.problems.append(f"{info.path}: no face found in any frame")
+                log.error("%s: no face found in any frame (skipped)", info.path)
+            else:
+                gaps = int((~self.found[name]).sum())
+                if gaps:
+                    log.warning("%s: no face in %d of %d frames (flagged, left out)", info.path, gaps,
+                                len(self.found[name]))
+        self.usable = [(i, n) for i, n in zip(self.infos, self.names, strict=True) if self.found[n].any()]
+        if self.rig is not None:
+            # A synchronised take: the first camera's video is tracked, every camera contributes texture.
+            if len(self.infos) != len(self.rig):
+                raise FacerigError("--rig: every video of the take must be readable: "
+                                   + "; ".join(self.problems))
+            for info, cam in zip(self.infos, self.rig, strict=True):
+                if (info.width, info.height) != (cam.width, cam.height):
+                    raise FacerigError(f"--rig: {info.path} is {info.width}x{info.height}, its camera says "
+                                       f"{cam.width}x{cam.height}")
+            self.views = self.infos
+            self.usable = [(i, n) for i, n in self.usable if i is self.infos[0]]
+            if not self.usable:
+                raise FacerigError(f"no face found in the reference view {self.infos[0].path}")
+        if not self.usable:
+            raise FacerigError("no face found in any video: " + "; ".join(self.problems))
 
     # 2. registration and the deformation model ------------------------------------------------------------
-    head_dir = out / "head"
-    model_path = work.root / "deformation.safetensors"
-    neutral_path = work.root / "neutral.npz"
-    sig = _signature([work.state.get(f"landmarks/{n}") for _, n in usable], options.key_frames,
-                     options.deformation_modes)
-    if work.fresh("registration", sig, model_path, neutral_path):
-        deformation = DeformationModel.load(model_path)
-        with np.load(neutral_path, allow_pickle=False) as z:
-            neutral = z["neutral"]
-    else:
-        first_clip = usable[0][1]
+    def register(self) -> None:
+        """Fit the template to the first face, register key frames, build the PCA deformation model."""
+        from facerig.capture.geometry import EXPRESSION_WEIGHTS, DeformationModel, register
+        from facerig.geom.mesh import vertex_normals
+
+        template, found, landmarks = self.template, self.found, self.landmarks
+        model_path = self.work.root / "deformation.safetensors"
+        neutral_path = self.work.root / "neutral.npz"
+        sig = _signature([self.work.state.get(f"landmarks/{n}") for _, n in self.usable],
+                         self.options.key_frames, self.options.deformation_modes)
+        if self.work.fresh("registration", sig, model_path, neutral_path):
+            self.deformation = DeformationModel.load(model_path)
+            with np.load(neutral_path, allow_pickle=False) as z:
+                self.neutral = z["neutral"]
+            return
+        first_clip = self.usable[0][1]
         first = int(np.flatnonzero(found[first_clip])[0])
         target = template.landmarks_to_vertices(landmarks_to_head_space(landmarks[first_clip][first]))
         normals = vertex_normals(target, template.triangles)
@@ -294,184 +381,345 @@ def prepare(
         # landmarks are in pixels, so a head nearer the camera looks larger) + Laplacian-regularised
         # offsets.  Every template vertex is a FaceMesh landmark, so all of them are landmark
         # correspondences: they see motion along the surface that point-to-plane distances cannot.
-        pool = [(n, int(i)) for _, n in usable for i in np.flatnonzero(found[n])]
+        pool = [(n, int(i)) for _, n in self.usable for i in np.flatnonzero(found[n])]
         pool_shapes = np.stack([template.landmarks_to_vertices(landmarks[n][i]) for n, i in pool])
-        keys = choose_key_frames(pool_shapes, options.key_frames)
+        keys = choose_key_frames(pool_shapes, self.options.key_frames)
         every = np.arange(len(neutral))
         shapes = [neutral]
-        for k in bar(keys, len(keys), "registration"):
+        for k in self.bar(keys, len(keys), "registration"):
             n, i = pool[k]
             tgt = template.landmarks_to_vertices(landmarks_to_head_space(landmarks[n][i]))
             fit = register(neutral, template.triangles, np.zeros((0, *neutral.shape)), tgt,
                            vertex_normals(tgt, template.triangles), (every, tgt), fit_scale=True,
-                           fit_basis=False, fit_offsets=True, weights=EXPRESSION_WEIGHTS, init=neutral_fit.pose)
+                           fit_basis=False, fit_offsets=True, weights=EXPRESSION_WEIGHTS,
+                           init=neutral_fit.pose)
             shapes.append(fit.shape)
-        deformation = DeformationModel.fit(np.stack(shapes), n_components=options.deformation_modes)
+        deformation = DeformationModel.fit(np.stack(shapes), n_components=self.options.deformation_modes)
         deformation = replace(deformation, mean=neutral) if hasattr(deformation, "mean") else deformation
         deformation.save(model_path)
-        np.savez(neutral_path, neutral=neutral)
-        work.done("registration", sig)
+        self.work.save_npz(neutral_path, neutral=neutral)
+        self.work.done("registration", sig)
+        self.deformation, self.neutral = deformation, neutral
 
     # 3. tracking -----------------------------------------------------------------------------------------
-    tracks: dict[str, dict[str, np.ndarray]] = {}
-    face_size = float(np.linalg.norm(neutral.max(0) - neutral.min(0)))
-    for info, name in usable:
-        path = out / "tracking" / f"{name}.safetensors"
-        sig = _signature(work.state.get("registration"), work.state.get(f"landmarks/{name}"), options.fov_y_deg,
-                         options.max_rmse_fraction)
-        if work.fresh(f"tracking/{name}", sig, path):
-            tracks[name] = ds.load_arrays(path)
-            continue
-        camera = _tracking_camera(info, rig, options)
-        tracker = FaceTracker(deformation.mean, deformation.basis, deformation.stddev, template.triangles, camera)
-        n_frames = len(found[name])
-        k = deformation.basis.shape[0]
-        pose = np.full((n_frames, 7), np.nan)
-        coeffs = np.full((n_frames, k), np.nan)
-        verts = np.full((n_frames, len(neutral), 3), np.nan, np.float32)
-        rmse = np.full(n_frames, np.nan)
-        ok = np.zeros(n_frames, bool)
-        reasons: list[str] = [""] * n_frames
-        for i, rgb in enumerate(bar(frames(info.path), n_frames, f"tracking {name}")):
-            if i >= n_frames:
-                break
-            lm2d = template.landmarks_to_vertices(landmarks[name][i][:, :2]) if found[name][i] else None
-            res = tracker.track(rgb.astype(np.float64) / 255.0, lm2d)
-            # A face-size-relative threshold on top of the tracker's own check.
-            px_face = face_size * camera.fy / max(float(np.median(res.vertices[:, 2])), 1e-6) if res.ok else 0
-            if res.ok and res.landmark_rmse_px > options.max_rmse_fraction * px_face:
-                res = replace(res, ok=False, reason=f"landmark RMSE {res.landmark_rmse_px:.1f} px too high")
-            ok[i] = res.ok
-            reasons[i] = res.reason or ("" if res.ok else "tracking failed")
-            if res.ok:
-                pose[i] = res.pose.as_vector()
-                coeffs[i] = res.coeffs
-                verts[i] = res.vertices
-                rmse[i] = res.landmark_rmse_px
-        tracks[name] = {"pose": pose, "coeffs": coeffs, "vertices_cam": verts, "rmse": rmse, "ok": ok,
-                        "landmarks": landmarks[name].astype(np.float32)}
-        ds.save_arrays(path, tracks[name], metadata={"reasons": json.dumps(reasons)})
-        work.done(f"tracking/{name}", sig)
+    def track(self) -> None:
+        """Per frame pose and deformation coefficients of every usable clip, cached per clip."""
+        from facerig.capture.tracking import FaceTracker
 
-    # 4. textures: static texture, then region patches per tracked frame -------------------------------------
-    cam_of = {n: _tracking_camera(i, rig, options) for i, n in usable}
-    if rig is not None:
-        return _finish_multiview(out, work, usable, views, rig, tracks, found, template, deformation, neutral,
-                                 rois, region_vertices, uvmap, options, problems, infos, started, bar)
-    static_path = head_dir / "texture.png"
-    sig_tex = _signature([work.state.get(f"tracking/{n}") for _, n in usable], size, options.static_frames)
-    if work.fresh("static_texture", sig_tex, static_path, head_dir / "head.toml"):
-        from PIL import Image
+        deformation, neutral, template = self.deformation, self.neutral, self.template
+        face_size = float(np.linalg.norm(neutral.max(0) - neutral.min(0)))
+        for info, name in self.usable:
+            path = self.out / "tracking" / f"{name}.safetensors"
+            camera = self.tracking_camera(info)
+            # The rig's intrinsics are part of the signature: the same clip tracked without the rig is
+            # tracked through another camera.
+            rig_part = () if self.rig is None else (_camera_signature(camera),)
+            sig = _signature(self.work.state.get("registration"), self.work.state.get(f"landmarks/{name}"),
+                             self.options.fov_y_deg, self.options.max_rmse_fraction, *rig_part)
+            if self.work.fresh(f"tracking/{name}", sig, path):
+                self.tracks[name] = ds.load_arrays(path)
+                continue
+            tracker = FaceTracker(deformation.mean, deformation.basis, deformation.stddev, template.triangles,
+                                  camera)
+            found, landmarks = self.found[name], self.landmarks[name]
+            n_frames = len(found)
+            k = deformation.basis.shape[0]
+            pose = np.full((n_frames, 7), np.nan)
+            coeffs = np.full((n_frames, k), np.nan)
+            verts = np.full((n_frames, len(neutral), 3), np.nan, np.float32)
+            rmse = np.full(n_frames, np.nan)
+            ok = np.zeros(n_frames, bool)
+            reasons: list[str] = [""] * n_frames
+            for i, rgb in enumerate(self.bar(frames(info.path), n_frames, f"tracking {name}")):
+                if i >= n_frames:
+                    break
+                lm2d = template.landmarks_to_vertices(landmarks[i][:, :2]) if found[i] else None
+                res = tracker.track(rgb.astype(np.float64) / 255.0, lm2d)
+                # A face-size-relative threshold on top of the tracker's own check.
+                if res.ok:
+                    px_face = face_size * camera.fy / max(float(np.median(res.vertices[:, 2])), 1e-6)
+                    if res.landmark_rmse_px > self.options.max_rmse_fraction * px_face:
+                        reason = f"landmark RMSE {res.landmark_rmse_px:.1f} px too high"
+                        res = replace(res, ok=False, reason=reason)
+                ok[i] = res.ok
+                reasons[i] = res.reason or ("" if res.ok else "tracking failed")
+                if res.ok:
+                    pose[i] = res.pose.as_vector()
+                    coeffs[i] = res.coeffs
+                    verts[i] = res.vertices
+                    rmse[i] = res.landmark_rmse_px
+            self.tracks[name] = {"pose": pose, "coeffs": coeffs, "vertices_cam": verts, "rmse": rmse,
+                                 "ok": ok, "landmarks": landmarks.astype(np.float32)}
+            ds.save_arrays(path, self.tracks[name], metadata={"reasons": json.dumps(reasons)})
+            self.work.done(f"tracking/{name}", sig)
 
-        static = np.asarray(Image.open(static_path).convert("RGB"), np.float64) / 255.0
-    else:
-        acc = TextureAccumulator(size)
-        picks = [(n, int(i)) for _, n in usable for i in np.flatnonzero(tracks[n]["ok"])]
-        step = max(1, len(picks) // options.static_frames)
+    def tracked_shapes(self, clip: str, index: np.ndarray) -> np.ndarray:
+        """(N, V, 3) head-space shapes of the given tracked frames: mean + basis x coefficients."""
+        d = self.deformation
+        coeffs = np.nan_to_num(self.tracks[clip]["coeffs"][index])
+        return d.mean[None] + np.einsum("nk,kvd->nvd", coeffs, d.basis)
+
+    def _save_region_arrays(self, clip: str, patches: dict[str, np.ndarray], index: np.ndarray) -> None:
+        shapes = self.tracked_shapes(clip, index)
+        for r, arr in patches.items():
+            ds.save_arrays(self.out / "regions" / r / f"{clip}.safetensors", {
+                "patches": arr,
+                "vertices": shapes[:, self.region_vertices[r]].astype(np.float32),
+                "frame": index.astype(np.int32),
+            })
+
+    # 4a. textures from one camera (paper §4.3) -----------------------------------------------------------
+    def _static_signature(self) -> str:
+        return _signature([self.work.state.get(f"tracking/{n}") for _, n in self.usable], self.size,
+                          self.options.static_frames)
+
+    def static_texture(self) -> None:
+        """The head's texture: a weighted mean of ``static_frames`` tracked frames unwrapped; writes head/."""
+        static_path = self.head_dir / "texture.png"
+        sig = self._static_signature()
+        if self.work.fresh("static_texture", sig, static_path, self.head_dir / "head.toml"):
+            from PIL import Image
+
+            self.static = np.asarray(Image.open(static_path).convert("RGB"), np.float64) / 255.0
+            return
+        acc = TextureAccumulator(self.size)
+        picks = [(n, int(i)) for _, n in self.usable for i in np.flatnonzero(self.tracks[n]["ok"])]
+        step = max(1, len(picks) // self.options.static_frames)
         wanted: dict[str, set[int]] = {}
         for n, i in picks[::step]:
             wanted.setdefault(n, set()).add(i)
-        for info, name in usable:
+        for info, name in self.usable:
+            camera = self.tracking_camera(info)
             for i, rgb in enumerate(frames(info.path)):
                 if i in wanted.get(name, ()):
-                    tex, w = unwrap(rgb / 255.0, tracks[name]["vertices_cam"][i].astype(np.float64),
-                                    template.triangles, cam_of[name], uvmap)
+                    tex, w = unwrap(rgb / 255.0, self.tracks[name]["vertices_cam"][i].astype(np.float64),
+                                    self.template.triangles, camera, self.uvmap)
                     acc.add(tex, w)
-        static = acc.result(uvmap.covered)
-        write_head(head_dir, static, neutral, deformation.basis, template)
-        work.done("static_texture", sig_tex)
+        self.static = acc.result(self.uvmap.covered)
+        write_head(self.head_dir, self.static, self.neutral, self.deformation.basis, self.template)
+        self.work.done("static_texture", sig)
 
-    manifest = ds.Manifest(
-        texture_size=size,
-        regions=[ds.RegionEntry(n, list(rois[n]), region_vertices[n].tolist()) for n in rois],
-        clips=[ds.ClipEntry(n, str(i.path), i.fps, i.width, i.height, len(found[n])) for i, n in usable],
-    )
-    for info, name in usable:
-        tr = tracks[name]
-        reasons = {}
-        for i in range(len(tr["ok"])):
-            reason = None
-            if not found[name][i]:
-                reason = "no face found"
-            elif not tr["ok"][i]:
-                reason = "tracking failed"
-            reasons[i] = reason
-            manifest.frames.append(ds.FrameEntry(
-                clip=name, index=i, t=i / info.fps, tracked=bool(tr["ok"][i]), split="",
-                landmark_rmse_px=None if not tr["ok"][i] else round(float(tr["rmse"][i]), 4), reason=reason))
-    ds.split_frames(manifest.frames, [n for _, n in usable], options.val_fraction)
+    def region_patches(self) -> None:
+        """Per tracked frame the region patches unwrapped through its tracked mesh, cached per clip."""
+        template = self.template
+        for info, name in self.usable:
+            sig = _signature(self._static_signature(), self.rois, self.work.state.get(f"tracking/{name}"))
+            if self.work.fresh(f"regions/{name}", sig, *self.region_files(name)):
+                continue
+            tr = self.tracks[name]
+            camera = self.tracking_camera(info)
+            keep = np.flatnonzero(tr["ok"])
+            per_region: dict[str, list[np.ndarray]] = {r: [] for r in self.rois}
+            for i, rgb in enumerate(self.bar(frames(info.path), len(tr["ok"]), f"textures {name}")):
+                if i >= len(tr["ok"]):
+                    break
+                if not tr["ok"][i]:
+                    continue
+                vc = tr["vertices_cam"][i].astype(np.float64)
+                zbuf = depth_buffer(vc, template.triangles, camera)
+                for r, roi in self.rois.items():
+                    tex, w = unwrap(rgb / 255.0, vc, template.triangles, camera, self.uvmap, roi=roi,
+                                    zbuf=zbuf)
+                    x, y, rw, rh = roi
+                    base = self.static[y : y + rh, x : x + rw]
+                    # Grazing or hidden texels fall back to the static texture.
+                    a = np.clip(w / 0.25, 0.0, 1.0)[..., None]
+                    per_region[r].append(np.clip(a * tex + (1 - a) * base, 0, 1))
+            patches = {r: _quantise(p, self.rois[r]) for r, p in per_region.items()}
+            self._save_region_arrays(name, patches, keep)
+            self.work.done(f"regions/{name}", sig)
 
-    drift_all = []
-    for info, name in usable:
-        files = [out / "regions" / r / f"{name}.safetensors" for r in rois]
-        sig = _signature(sig_tex, rois, work.state.get(f"tracking/{name}"))
-        if work.fresh(f"regions/{name}", sig, *files):
-            continue
-        tr = tracks[name]
-        keep = np.flatnonzero(tr["ok"])
-        per_region = {r: [] for r in rois}
-        for i, rgb in enumerate(bar(frames(info.path), len(tr["ok"]), f"textures {name}")):
-            if i >= len(tr["ok"]):
+    # 4b. textures from every camera of a take ------------------------------------------------------------
+    def multiview_textures(self) -> None:
+        """Textures from every camera of a take: per-triangle camera choice (graph cut with the temporal term,
+        over windows of ``texture_window`` tracked frames), assembled with Poisson seams; their mean is the
+        head's texture, their crops the region patches (texels no camera saw take the head's texture).
+
+        Resumable by window: each finished window is a file in ``work/multiview_CLIP/`` (its frames, labels
+        and quantised crops) and the running texture sums are checkpointed after it, so an interrupted run
+        continues with the next window and ends with exactly the files an uninterrupted one writes.
+        """
+        info, name = self.usable[0]
+        folder = self.work.root / f"multiview_{name}"
+        checkpoint = folder / "accumulator.npz"
+        sig = _signature(self.work.state.get(f"tracking/{name}"), [_clip_signature(v) for v in self.views],
+                         [_camera_signature(c) for c in self.rig], self.size, self.options.texture_window,
+                         self.rois)
+        outputs = [*self.region_files(name), self.head_dir / "texture.png", self.head_dir / "head.toml"]
+        acc, windows = self._multiview_checkpoint(checkpoint, sig)
+        if self.work.fresh(f"multiview/{name}", sig, checkpoint, *outputs) and acc is not None:
+            self.camera_switches = _camera_switches(windows)
+            return
+        if acc is None:
+            # Nothing to resume: start the stage over (windows of an older signature are stale).
+            for f in folder.glob("window_*.npz"):
+                f.unlink()
+            acc, windows = TextureAccumulator(self.size), []
+        else:
+            log.info("multi-view textures: %d window(s) done, continuing", len(windows))
+        self._texture_windows(name, folder, checkpoint, sig, acc, windows)
+        self.static = acc.result(self.uvmap.covered)
+        write_head(self.head_dir, self.static, self.neutral, self.deformation.basis, self.template)
+        index = np.concatenate([w["frames"] for w in windows]) if windows else np.zeros(0, np.int64)
+        patches = {}
+        for r, (x, y, w, h) in self.rois.items():
+            base = _quantise([self.static[y : y + h, x : x + w]], (x, y, w, h))[0]
+            if windows:
+                seen = np.concatenate([win[f"seen_{r}"] for win in windows])[..., None]
+                patches[r] = np.where(seen, np.concatenate([win[f"patches_{r}"] for win in windows]), base)
+            else:
+                patches[r] = _quantise([], (x, y, w, h))
+        self._save_region_arrays(name, patches, index)
+        self.camera_switches = _camera_switches(windows)
+        self.work.done(f"multiview/{name}", sig)
+
+    def _multiview_checkpoint(self, checkpoint: Path, sig: str) -> tuple[TextureAccumulator | None, list]:
+        """The texture sums and finished windows of an earlier run with this signature, else (None, [])."""
+        if not checkpoint.exists():
+            return None, []
+        with np.load(checkpoint, allow_pickle=False) as z:
+            if str(z["signature"]) != sig:
+                return None, []
+            count = int(z["windows"])
+            acc = TextureAccumulator(self.size)
+            acc.sum, acc.weight = z["sum"], z["weight"]
+        files = [checkpoint.parent / f"window_{w:04d}.npz" for w in range(count)]
+        if not all(f.exists() for f in files):
+            return None, []
+        windows = []
+        for f in files:
+            with np.load(f, allow_pickle=False) as z:
+                windows.append({k: z[k] for k in z.files})
+        return acc, windows
+
+    def _texture_windows(self, name: str, folder: Path, checkpoint: Path, sig: str, acc: TextureAccumulator,
+                         windows: list[dict[str, np.ndarray]]) -> None:
+        """Select cameras and assemble textures for the tracked frames after the finished ``windows``."""
+        from facerig.capture import multiview as mv
+
+        template, rig, size = self.template, self.rig, self.size
+        tr = self.tracks[name]
+        to_world = np.linalg.inv(rig[0].extrinsics)
+        layout = mv.uv_layout(template.triangles, template.uvs, size)
+        start = int(windows[-1]["frames"][-1]) + 1 if windows else 0
+        buffer: list[tuple[int, np.ndarray, list[np.ndarray]]] = []
+
+        def flush() -> None:
+            if not buffer:
+                return
+            labels = mv.select_cameras([(v, imgs) for _, v, imgs in buffer], template.triangles, rig)
+            crops: dict[str, list[np.ndarray]] = {r: [] for r in self.rois}
+            for (_, v, imgs), lab in zip(buffer, labels, strict=True):
+                tex, mask = mv.assemble_texture(v, template.triangles, template.uvs, rig, imgs, lab, size,
+                                                layout=layout)
+                acc.add(tex, mask.astype(float))
+                for r, (x, y, w, h) in self.rois.items():
+                    crops[r].append(tex[y : y + h, x : x + w])
+            win = {"frames": np.array([i for i, _, _ in buffer], np.int64), "labels": labels.astype(np.int16)}
+            for r, ps in crops.items():
+                win[f"patches_{r}"] = _quantise(ps, self.rois[r])
+                win[f"seen_{r}"] = np.stack(ps).sum(-1) > 0
+            # The window's file first, then the checkpoint that counts it: a crash in between redoes it.
+            self.work.save_npz(folder / f"window_{len(windows):04d}.npz", **win)
+            windows.append(win)
+            self._save_checkpoint(checkpoint, sig, len(windows), acc)
+            buffer.clear()
+
+        n = len(tr["ok"])
+        for i, batch in enumerate(self.bar(_frames_of_take(self.views), n, "multi-view textures")):
+            if i >= n:
                 break
-            if not tr["ok"][i]:
+            if i < start or not tr["ok"][i]:
                 continue
             vc = tr["vertices_cam"][i].astype(np.float64)
-            zbuf = depth_buffer(vc, template.triangles, cam_of[name])
-            for r, roi in rois.items():
-                tex, w = unwrap(rgb / 255.0, vc, template.triangles, cam_of[name], uvmap, roi=roi, zbuf=zbuf)
-                x, y, rw, rh = roi
-                base = static[y : y + rh, x : x + rw]
-                a = np.clip(w / 0.25, 0.0, 1.0)[..., None]  # grazing or hidden texels fall back to the static
-                per_region[r].append(np.clip(a * tex + (1 - a) * base, 0, 1))
-        shapes = deformation.mean[None] + np.einsum("nk,kvd->nvd", np.nan_to_num(tr["coeffs"][keep]), deformation.basis)
-        for r, patches in per_region.items():
-            arr = (np.stack(patches) * 255 + 0.5).astype(np.uint8) if patches else np.zeros((0, rois[r][3], rois[r][2], 3), np.uint8)
-            ds.save_arrays(out / "regions" / r / f"{name}.safetensors", {
-                "patches": arr,
-                "vertices": shapes[:, region_vertices[r]].astype(np.float32),
-                "frame": keep.astype(np.int32),
-            })
-        work.done(f"regions/{name}", sig)
+            world = vc @ to_world[:3, :3].T + to_world[:3, 3]
+            buffer.append((i, world, [b.astype(np.float64) / 255.0 for b in batch]))
+            if len(buffer) >= self.options.texture_window:
+                flush()
+        flush()
+        if not windows:  # no tracked frame: still checkpoint, so the finished stage is recognised
+            self._save_checkpoint(checkpoint, sig, 0, acc)
 
-    # 5. drift, report, figures -------------------------------------------------------------------------
-    for _, name in usable:
-        drift_all.append(crop_drift(tracks[name], template, cam_of[name], rois, size))
-    drift = np.concatenate([d for d in drift_all if len(d)]) if any(len(d) for d in drift_all) else np.zeros(0)
-    manifest.save(out)
-    total = sum(len(found[n]) for _, n in usable) + sum(i.frames for i in infos if i not in [u[0] for u in usable])
-    tracked = sum(int(tracks[n]["ok"].sum()) for _, n in usable)
-    all_rmse = np.concatenate([tracks[n]["rmse"][tracks[n]["ok"]] for _, n in usable])
-    report = {
-        "frames_total": int(total),
-        "frames_tracked": int(tracked),
-        "landmark_rmse_px": round(float(np.sqrt(np.mean(all_rmse**2))), 4) if len(all_rmse) else None,
-        "regions": [{"name": n, "width": rois[n][2], "height": rois[n][3], "vertex_count": int(len(region_vertices[n]))}
-                    for n in rois],
-        "train_frames": sum(1 for f in manifest.frames if f.split == "train"),
-        "val_frames": sum(1 for f in manifest.frames if f.split == "val"),
-        "clips": [{"name": n, "path": str(i.path), "frames": int(len(found[n])),
-                   "faces_found": int(found[n].sum()), "tracked": int(tracks[n]["ok"].sum())} for i, n in usable],
-        "problems": problems,
-        "texture_size": size,
-        "deformation_modes": int(deformation.basis.shape[0]),
-        "crop_drift_texels": {
-            "mean": round(float(drift.mean()), 4) if len(drift) else None,
-            "p95": round(float(np.percentile(drift, 95)), 4) if len(drift) else None,
-            "max": round(float(drift.max()), 4) if len(drift) else None,
-        },
-        "seconds": round(time.time() - started, 1),
-    }
-    ds.atomic_write_text(out / "report.json", json.dumps(report, indent=1) + "\n")
-    write_figures(out, manifest, tracks, usable)
-    return report
+    def _save_checkpoint(self, checkpoint: Path, sig: str, windows: int, acc: TextureAccumulator) -> None:
+        self.work.save_npz(checkpoint, signature=np.array(sig), windows=np.array(windows), sum=acc.sum,
+                           weight=acc.weight)
+
+    # 5. manifest, report ---------------------------------------------------------------------------------
+    def write_dataset(self) -> dict:
+        """manifest.json and report.json, for the single- and the multi-view path alike."""
+        usable, found, tracks, rois = self.usable, self.found, self.tracks, self.rois
+        manifest = ds.Manifest(
+            texture_size=self.size,
+            regions=[ds.RegionEntry(n, list(rois[n]), self.region_vertices[n].tolist()) for n in rois],
+            clips=[ds.ClipEntry(n, str(i.path), i.fps, i.width, i.height, len(found[n])) for i, n in usable],
+        )
+        for info, name in usable:
+            tr = tracks[name]
+            for i in range(len(tr["ok"])):
+                ok = bool(tr["ok"][i])
+                reason = None if ok else ("no face found" if not found[name][i] else "tracking failed")
+                manifest.frames.append(ds.FrameEntry(
+                    clip=name, index=i, t=i / info.fps, tracked=ok, split="",
+                    landmark_rmse_px=round(float(tr["rmse"][i]), 4) if ok else None, reason=reason))
+        ds.split_frames(manifest.frames, [n for _, n in usable], self.options.val_fraction)
+        manifest.save(self.out)
+        self.manifest = manifest
+
+        drifts = [crop_drift(tracks[n], self.template, self.tracking_camera(i), rois, self.size)
+                  for i, n in usable]
+        drift = np.concatenate(drifts) if drifts else np.zeros(0)
+        # Clips left out still count their frames; a take's other views are not clips of the dataset.
+        kept = {id(i) for i, _ in usable} | {id(v) for v in self.views}
+        total = sum(len(found[n]) for _, n in usable) + sum(i.frames for i in self.infos if id(i) not in kept)
+        all_rmse = np.concatenate([tracks[n]["rmse"][tracks[n]["ok"]] for _, n in usable])
+        report: dict = {
+            "frames_total": int(total),
+            "frames_tracked": sum(int(tracks[n]["ok"].sum()) for _, n in usable),
+            "landmark_rmse_px": round(float(np.sqrt(np.mean(all_rmse**2))), 4) if len(all_rmse) else None,
+            "regions": [{"name": n, "width": rois[n][2], "height": rois[n][3],
+                         "vertex_count": int(len(self.region_vertices[n]))} for n in rois],
+            "train_frames": sum(1 for f in manifest.frames if f.split == "train"),
+            "val_frames": sum(1 for f in manifest.frames if f.split == "val"),
+        }
+        if self.rig is not None:
+            report["cameras"] = len(self.rig)
+            report["camera_switches"] = int(self.camera_switches)
+        report.update({
+            "clips": [{"name": n, "path": str(i.path), "frames": int(len(found[n])),
+                       "faces_found": int(found[n].sum()), "tracked": int(tracks[n]["ok"].sum())}
+                      for i, n in usable],
+            "problems": self.problems,
+            "texture_size": self.size,
+            "deformation_modes": int(self.deformation.basis.shape[0]),
+            "crop_drift_texels": {
+                "mean": round(float(drift.mean()), 4) if len(drift) else None,
+                "p95": round(float(np.percentile(drift, 95)), 4) if len(drift) else None,
+                "max": round(float(drift.max()), 4) if len(drift) else None,
+            },
+            "seconds": round(time.time() - self.started, 1),
+        })
+        ds.atomic_write_text(self.out / "report.json", json.dumps(report, indent=1) + "\n")
+        return report
 
 
-def _tracking_camera(info: ClipInfo, rig, options: PrepareOptions) -> PinholeCamera:
-    """The camera tracking works in: the rig's reference camera without its extrinsics, else an assumed fov."""
-    if rig is None:
-        return PinholeCamera.from_fov(info.width, info.height, options.fov_y_deg)
-    c = rig[0]
-    return PinholeCamera(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
+def _quantise(patches: Sequence[np.ndarray], roi: tuple[int, int, int, int]) -> np.ndarray:
+    """Patches in [0, 1] -> (N, h, w, 3) uint8, as the region datasets store them."""
+    if not len(patches):
+        return np.zeros((0, roi[3], roi[2], 3), np.uint8)
+    return (np.clip(np.stack(patches), 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def _camera_switches(windows: list[dict[str, np.ndarray]]) -> int:
+    """Triangles changing camera between consecutive frames: within each window (the graph cut's temporal
+    term) and between a window's last frame and the next one's first."""
+    from facerig.capture.multiview import camera_switches
+
+    total, prev = 0, None
+    for w in windows:
+        labels = w["labels"]
+        total += camera_switches(labels) + (0 if prev is None else int((labels[0] != prev).sum()))
+        prev = labels[-1]
+    return total
 
 
 def _frames_of_take(views: list[ClipInfo]):
@@ -485,98 +733,6 @@ def _frames_of_take(views: list[ClipInfo]):
             except StopIteration:
                 return
         yield batch
-
-
-def _finish_multiview(out, work, usable, views, rig, tracks, found, template, deformation, neutral, rois,
-                      region_vertices, uvmap, options, problems, infos, started, bar, window: int = 25) -> dict:
-    """Textures from every camera of a take: per-triangle camera choice (graph cut with the temporal term,
-    over windows of ``window`` frames), assembled with Poisson seams; then the same dataset and report."""
-    from facerig.capture.multiview import assemble_texture, camera_switches, select_cameras, uv_layout
-
-    size = options.texture_size
-    _, name = usable[0]
-    tr = tracks[name]
-    to_world = np.linalg.inv(rig[0].extrinsics)
-    ok = np.flatnonzero(tr["ok"])
-    layout = uv_layout(template.triangles, template.uvs, size)
-    per_region = {r: [] for r in rois}
-    acc = TextureAccumulator(size)
-    switches = 0
-    buffer: list[tuple[int, np.ndarray, np.ndarray]] = []
-    prev_labels = None
-
-    def flush() -> None:
-        nonlocal switches, prev_labels
-        if not buffer:
-            return
-        labels = select_cameras([(v, imgs) for _, v, imgs in buffer], template.triangles, rig)
-        switches += camera_switches(labels) + (0 if prev_labels is None else int((labels[0] != prev_labels).sum()))
-        prev_labels = labels[-1]
-        for (_, v, imgs), lab in zip(buffer, labels, strict=True):
-            tex, mask = assemble_texture(v, template.triangles, template.uvs, rig, imgs, lab, size, layout=layout)
-            acc.add(tex, mask.astype(float))
-            for r, (x, y, w, h) in rois.items():
-                per_region[r].append(tex[y : y + h, x : x + w])
-        buffer.clear()
-
-    for i, batch in enumerate(bar(_frames_of_take(views), len(tr["ok"]), "multi-view textures")):
-        if i >= len(tr["ok"]):
-            break
-        if not tr["ok"][i]:
-            continue
-        vc = tr["vertices_cam"][i].astype(np.float64)
-        world = vc @ to_world[:3, :3].T + to_world[:3, 3]
-        buffer.append((i, world, [b.astype(np.float64) / 255.0 for b in batch]))
-        if len(buffer) >= window:
-            flush()
-    flush()
-    static = acc.result(uvmap.covered)
-    head_dir = out / "head"
-    write_head(head_dir, static, neutral, deformation.basis, template)
-    # Region patches: texels no camera saw take the static texture.
-    shapes = deformation.mean[None] + np.einsum("nk,kvd->nvd", np.nan_to_num(tr["coeffs"][ok]), deformation.basis)
-    for r, patches in per_region.items():
-        x, y, w, h = rois[r]
-        base = static[y : y + h, x : x + w]
-        arr = np.stack([np.where(p.sum(-1, keepdims=True) > 0, p, base) for p in patches]) if patches else \
-            np.zeros((0, h, w, 3))
-        ds.save_arrays(out / "regions" / r / f"{name}.safetensors", {
-            "patches": (np.clip(arr, 0, 1) * 255 + 0.5).astype(np.uint8),
-            "vertices": shapes[:, region_vertices[r]].astype(np.float32),
-            "frame": ok[: len(arr)].astype(np.int32),
-        })
-    manifest = ds.Manifest(
-        texture_size=size,
-        regions=[ds.RegionEntry(n, list(rois[n]), region_vertices[n].tolist()) for n in rois],
-        clips=[ds.ClipEntry(name, str(usable[0][0].path), usable[0][0].fps, usable[0][0].width,
-                            usable[0][0].height, len(found[name]))],
-    )
-    for i in range(len(tr["ok"])):
-        reason = None if tr["ok"][i] else ("no face found" if not found[name][i] else "tracking failed")
-        manifest.frames.append(ds.FrameEntry(clip=name, index=i, t=i / usable[0][0].fps, tracked=bool(tr["ok"][i]),
-                                             split="", landmark_rmse_px=None if not tr["ok"][i] else
-                                             round(float(tr["rmse"][i]), 4), reason=reason))
-    ds.split_frames(manifest.frames, [name], options.val_fraction)
-    manifest.save(out)
-    rmse = tr["rmse"][tr["ok"]]
-    report = {
-        "frames_total": int(len(tr["ok"])),
-        "frames_tracked": int(tr["ok"].sum()),
-        "landmark_rmse_px": round(float(np.sqrt(np.mean(rmse**2))), 4) if len(rmse) else None,
-        "regions": [{"name": n, "width": rois[n][2], "height": rois[n][3], "vertex_count": int(len(region_vertices[n]))}
-                    for n in rois],
-        "train_frames": sum(1 for f in manifest.frames if f.split == "train"),
-        "val_frames": sum(1 for f in manifest.frames if f.split == "val"),
-        "cameras": len(rig),
-        "camera_switches": int(switches),
-        "problems": problems,
-        "texture_size": size,
-        "deformation_modes": int(deformation.basis.shape[0]),
-        "seconds": round(time.time() - started, 1),
-    }
-    ds.atomic_write_text(out / "report.json", json.dumps(report, indent=1) + "\n")
-    write_figures(out, manifest, tracks, usable)
-    return report
 
 
 def write_head(head_dir: Path, texture: np.ndarray, neutral: np.ndarray, basis: np.ndarray, template: Template) -> None:
@@ -671,7 +827,8 @@ def write_figures(out: Path, manifest: ds.Manifest, tracks: dict, usable: list) 
 def run_cli(videos: Sequence[str], out: str, rig: str | None, regions: str | None, texture_size: int,
             max_frames: int | None, report: Callable[[str], None] = print) -> int:
     options = PrepareOptions(texture_size=texture_size, max_frames=max_frames)
-    res = prepare(videos, out, Path(regions) if regions else None, Path(rig) if rig else None, options)
+    res = PrepareRun(videos, out, Path(regions) if regions else None, Path(rig) if rig else None,
+                     options).run()
     share = res["frames_tracked"] / max(res["frames_total"], 1)
     report(f"prepare: {res['frames_tracked']}/{res['frames_total']} frames tracked ({share:.1%}), landmark RMSE "
            f"{res['landmark_rmse_px']} px, train {res['train_frames']} / val {res['val_frames']}; {out}/report.json")

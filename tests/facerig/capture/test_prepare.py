@@ -145,3 +145,69 @@ def test_multiview_take_with_a_rig(tmp_path):
 
     res = run_prepare(str(paths[0]), "--rig", str(rig), "--out", str(tmp_path / "bad"))
     assert res.returncode != 0 and "3 cameras but 1 videos" in res.stderr
+
+
+def test_multiview_textures_resume_after_an_interruption(tmp_path, monkeypatch):
+    """The multi-view texture stage, interrupted in its second window, continues there on the next run and
+    writes what an uninterrupted run writes; a run after it finished redoes none of it."""
+    from facerig.capture import multiview as mv
+    from facerig.capture.prepare import PrepareOptions, PrepareRun
+    from helpers import make_multiview_take
+
+    paths, rig = make_multiview_take(tmp_path / "take", n_frames=12)
+    out = tmp_path / "mv"
+    options = PrepareOptions(texture_size=256, texture_window=5)  # 12 tracked frames: windows of 5, 5, 2
+    windows_done = out / "work" / "multiview_centre"
+    calls: list[int] = []
+    select = mv.select_cameras
+
+    def interrupted_in_window(n: int | None):
+        def counted(frames, *args, **kwargs):
+            calls.append(len(frames))
+            if len(calls) == n:
+                raise KeyboardInterrupt  # what Ctrl-C does mid-stage
+            return select(frames, *args, **kwargs)
+        return counted
+
+    def run() -> dict:
+        return PrepareRun(paths, out, rig_file=rig, options=options, progress=False).run()
+
+    monkeypatch.setattr(mv, "select_cameras", interrupted_in_window(2))
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    assert calls == [5, 5]
+    assert [f.name for f in sorted(windows_done.glob("window_*.npz"))] == ["window_0000.npz"]
+    assert not (out / "report.json").exists()
+    first = (windows_done / "window_0000.npz").stat().st_mtime_ns
+
+    calls.clear()
+    monkeypatch.setattr(mv, "select_cameras", interrupted_in_window(None))
+    resumed = run()
+    assert calls == [5, 2]  # the second and third windows only
+    assert (windows_done / "window_0000.npz").stat().st_mtime_ns == first
+    assert resumed["cameras"] == 3 and resumed["frames_tracked"] == 12
+    arrays = {r: ds.load_arrays(out / "regions" / r / "centre.safetensors") for r in ("eyes", "mouth")}
+    texture = (out / "head" / "texture.png").read_bytes()
+    assert arrays["mouth"]["patches"].shape[0] == 12
+    assert list(arrays["mouth"]["frame"]) == list(range(12))
+
+    calls.clear()
+    stamps = {p: p.stat().st_mtime_ns for p in [*windows_done.iterdir(), out / "head" / "texture.png",
+                                                  *(out / "regions").rglob("*.safetensors")]}
+    state = (out / "work" / "state.json").read_text()
+    again = run()
+    assert calls == []
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert (out / "work" / "state.json").read_text() == state
+    assert again["camera_switches"] == resumed["camera_switches"]
+
+    # Redone from scratch (its cache removed), the stage writes the same head texture and region data.
+    for f in windows_done.iterdir():
+        f.unlink()
+    whole = run()
+    assert calls == [5, 5, 2]
+    assert (out / "head" / "texture.png").read_bytes() == texture
+    for r, a in arrays.items():
+        b = ds.load_arrays(out / "regions" / r / "centre.safetensors")
+        assert all(np.array_equal(a[k], b[k]) for k in ("patches", "vertices", "frame")), r
+    assert whole["camera_switches"] == resumed["camera_switches"]
