@@ -42,9 +42,14 @@ def run(args: argparse.Namespace, registry=None) -> int:
     from facerig.capture.facemesh import require_capture
 
     require_capture()  # before the models load and a progress bar starts
-    from facerig.models.encode import encode_video, track_format
+    from facerig.errors import FacerigError
+    from facerig.models.encode import encode_video
+    from facerig.wire.track import TrackError, track_format
 
-    track_format(args.out)  # refuse a bad extension before any work
+    try:
+        track_format(args.out)  # refuse a bad extension before any work
+    except TrackError as exc:
+        raise FacerigError(f"--out: {exc}") from None
     fov = {} if args.fov is None else {"fov_y_deg": args.fov}
     summary = encode_video(args.head, args.video, args.out, registry=registry, max_frames=args.max_frames,
                            progress=True, **fov)

@@ -27,9 +27,7 @@ The command around it is :mod:`facerig.cli.encode`.
 
 from __future__ import annotations
 
-import json
 import logging
-import os
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -37,24 +35,13 @@ from typing import Any
 import numpy as np
 
 from facerig.errors import FacerigError
+from facerig.wire.track import track_format, write_track
 
 log = logging.getLogger(__name__)
 
-JSONL_SUFFIXES = (".jsonl", ".ndjson", ".json")
-CSV_SUFFIXES = (".csv",)
 DEFAULT_FOV_Y_DEG = 30.0  # PrepareOptions.fov_y_deg
 MAX_RMSE_FRACTION = 0.04  # PrepareOptions.max_rmse_fraction
 DECIMALS = 5
-
-
-def track_format(path: Path) -> str:
-    suffix = Path(path).suffix.lower()
-    if suffix in JSONL_SUFFIXES:
-        return "jsonl"
-    if suffix in CSV_SUFFIXES:
-        return "csv"
-    raise FacerigError(f"--out: {path}: unknown track format {suffix or '(no extension)'!r}; "
-                       f"use .jsonl (JSON Lines) or .csv")
 
 
 def encode_video(
@@ -81,7 +68,7 @@ def encode_video(
     from facerig.registry import Registry, load_region_models
 
     out_file = Path(out_file)
-    fmt = track_format(out_file)
+    track_format(out_file)  # a bad extension fails before any work
     head = load_head(head_dir)
     if not head.regions:
         raise FacerigError(f"{head.root}: the head has no regions to encode")
@@ -164,26 +151,6 @@ def encode_video(
         raise FacerigError(f"{info.path}: no frames could be decoded")
     if last is None:
         raise FacerigError(f"{info.path}: no face could be tracked in any of its {len(rows)} frames")
-    _write_track(out_file, rows, names, fmt)
+    write_track(out_file, rows, names)
     log.info("encode: %d frames, %d tracked -> %s", len(rows), n_tracked, out_file)
     return {"frames": len(rows), "tracked": n_tracked, "regions": names, "out": str(out_file)}
-
-
-def _write_track(path: Path, rows: list[dict[str, Any]], regions: list[str], fmt: str) -> None:
-    if fmt == "jsonl":
-        text = "".join(json.dumps(r, allow_nan=False) + "\n" for r in rows)
-    else:
-        dims = {name: len(rows[0][name]) for name in regions}
-        header = ["t"] + [f"{name}.{j}" for name in regions for j in range(dims[name])] + ["tracked"]
-        lines = [",".join(header)]
-        for r in rows:
-            cells = [repr(r["t"])] + [repr(v) for name in regions for v in r[name]] + [str(int(r["tracked"]))]
-            lines.append(",".join(cells))
-        text = "\n".join(lines) + "\n"
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise FacerigError(f"--out: cannot write {path} ({exc.strerror or exc})") from None

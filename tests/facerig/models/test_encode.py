@@ -60,23 +60,6 @@ def test_the_mouth_latent_follows_the_rendered_mouth(track):
     assert np.corrcoef(truth[keep], got[keep])[0, 1] > 0.8
 
 
-def test_track_format_by_extension(tmp_path):
-    assert encode.track_format(tmp_path / "a.jsonl") == "jsonl"
-    assert encode.track_format(tmp_path / "a.CSV") == "csv"
-    with pytest.raises(FacerigError, match="unknown track format"):
-        encode.track_format(tmp_path / "a.txt")
-
-
-def test_csv_track_has_the_spec_header(tmp_path):
-    rows = [{"t": 0.0, "eyes": [0.5, -1.0], "mouth": [2.0, 0.0], "tracked": True},
-            {"t": 0.04, "eyes": [0.5, -1.0], "mouth": [2.0, 0.0], "tracked": False}]
-    out = tmp_path / "t.csv"
-    encode._write_track(out, rows, ["eyes", "mouth"], "csv")
-    lines = out.read_text().splitlines()
-    assert lines[0] == "t,eyes.0,eyes.1,mouth.0,mouth.1,tracked"
-    assert lines[1] == "0.0,0.5,-1.0,2.0,0.0,1" and lines[2].endswith(",0")
-
-
 def test_cli_refuses_bad_output_and_missing_video(tmp_path):
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")
