@@ -80,11 +80,15 @@ def run(args: argparse.Namespace) -> int:
 
 def describe(summary: dict) -> list[str]:
     """A few human lines about a finished run."""
-    lines = [f"trained {summary['region']} with {summary['plugin']}"
-             + (f" (preset {summary['preset']}, {summary['parameters'] / 1e6:.2f} M parameters)"
-                if summary.get("preset") else "")
+    about = []  # what a plugin reported: only some train in epochs, have presets or count parameters
+    if summary.get("preset"):
+        about.append(f"preset {summary['preset']}")
+    if summary.get("parameters"):
+        about.append(f"{summary['parameters'] / 1e6:.2f} M parameters")
+    lines = [f"trained {summary['region']} with {summary['plugin']}" + (f" ({', '.join(about)})" if about else "")
              + f" -> {summary['model']}"]
-    if summary.get("seconds_per_step"):
+    epoch_keys = ("epochs_run", "steps_per_epoch", "seconds_per_step", "seconds_per_epoch", "device")
+    if all(summary.get(k) is not None for k in epoch_keys):
         lines.append(f"  {summary['epochs_run']} epochs x {summary['steps_per_epoch']} steps in "
                      f"{summary['seconds']:.1f} s ({summary['seconds_per_step']:.3f} s/step, "
                      f"{summary['seconds_per_epoch']:.1f} s/epoch) on {summary['device']}"

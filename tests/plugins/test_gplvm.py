@@ -1,17 +1,16 @@
-"""The ``gplvm`` region model: a 1-D manifold embedded non-linearly, whitening, encode/decode, files."""
+"""The ``gplvm`` region model: a 1-D manifold embedded non-linearly, encode/decode, fitting, bad files.
+
+What every region model must do (shapes, whitening, batches, files, light import) is checked by
+tests/plugins/test_contract.py."""
 
 from __future__ import annotations
-
-import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
 from facerig.errors import PluginError
-from facerig.region_model import CONFIG_FILE, WEIGHTS_FILE
+from facerig.region_model import WEIGHTS_FILE
 from facerig_plugins.gplvm import GPLVMRegionModel
 from facerig_plugins.pca import PCARegionModel
 
@@ -47,20 +46,6 @@ def model(data):
     return GPLVMRegionModel.fit(patches, verts, latent_dim=2)
 
 
-def test_shapes_bounds_and_name(model):
-    assert GPLVMRegionModel.plugin_name == "gplvm"
-    assert model.latent_dim == 2
-    assert model.patch_shape == (H, W)
-    assert model.vertex_count == V
-    np.testing.assert_array_equal(model.latent_bounds, [[-4.0, 4.0], [-4.0, 4.0]])
-
-
-def test_latents_are_whitened_over_the_training_frames(model):
-    z = model.training_latents.astype(np.float64)
-    np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-5)
-    np.testing.assert_allclose(np.cov(z.T, bias=True), np.eye(2), atol=1e-4)
-
-
 def test_nonlinear_manifold_beats_linear_pca(model, data):
     patches, verts, _ = data
     gp_tex, gp_geo = reconstruction_error(model, patches, verts)
@@ -75,18 +60,11 @@ def test_new_frames_on_the_manifold_are_reconstructed(model):
     assert tex < 0.02 and geo < 0.2
 
 
-def test_decode_batch_matches_single_decodes_and_stays_in_range(model):
-    z = np.array([[0.0, 0.0], [1.5, -0.5], [-4.0, 4.0], [9.0, 9.0]], np.float32)
-    patches, verts = model.decode_batch(z)
-    assert patches.shape == (4, H, W, 3) and verts.shape == (4, V, 3)
-    assert patches.dtype == np.float32 and verts.dtype == np.float32
+def test_far_latents_revert_to_the_mean_frame_within_range(model):
+    patches, verts = model.decode_batch(np.array([[-4.0, 4.0], [9.0, 9.0]], np.float32))
     assert patches.min() >= 0.0 and patches.max() <= 1.0
-    for i in range(4):
-        p, v = model.decode(z[i])
-        np.testing.assert_allclose(p, patches[i], atol=1e-6)
-        np.testing.assert_allclose(v, verts[i], atol=1e-5)
     # Far from every training latent the GP reverts to the mean frame.
-    np.testing.assert_allclose(verts[3], model.mean_vertices, atol=1e-3)
+    np.testing.assert_allclose(verts[1], model.mean_vertices, atol=1e-3)
 
 
 def test_encode_is_within_bounds_and_round_trips(model):
@@ -132,19 +110,6 @@ def test_max_points_subsamples_and_is_deterministic(data):
     np.testing.assert_array_equal(a.latents, b.latents)
 
 
-def test_save_load_round_trip(model, tmp_path):
-    path = model.save(tmp_path / "eyes")
-    config = json.loads((path / CONFIG_FILE).read_text())
-    assert config["plugin"] == "gplvm" and config["class_name"] == "GPLVMRegionModel"
-    assert config["latent_dim"] == 2 and config["patch_shape"] == [H, W]
-    loaded = GPLVMRegionModel.load(path)
-    z = np.array([[0.3, -0.7], [2.0, 1.0]], np.float32)
-    for a, b in zip(model.decode_batch(z), loaded.decode_batch(z), strict=True):
-        np.testing.assert_allclose(a, b, atol=1e-6)
-    p, v = model.decode(z[0])
-    np.testing.assert_allclose(model.encode(p, v), loaded.encode(p, v), atol=1e-5)
-
-
 def test_load_reports_missing_and_bad_tensors(model, tmp_path):
     path = model.save(tmp_path / "m")
     tensors = load_file(str(path / WEIGHTS_FILE))
@@ -158,9 +123,3 @@ def test_load_reports_missing_and_bad_tensors(model, tmp_path):
     with pytest.raises(PluginError, match="kernel"):
         GPLVMRegionModel.load(tmp_path / "m2")
 
-
-def test_module_imports_numpy_only():
-    code = ("import sys, facerig_plugins.gplvm; "
-            "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'torch', 'matplotlib'}))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip() == "[]"

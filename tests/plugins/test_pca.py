@@ -1,18 +1,14 @@
-"""The ``pca`` region model: fit on synthetic data of known structure, whitening, encode/decode, files."""
+"""The ``pca`` region model: fit on synthetic data of known structure, encode/decode, its training hook,
+bad files.  What every region model must do is checked by tests/plugins/test_contract.py."""
 
 from __future__ import annotations
-
-import json
-import subprocess
-import sys
-from importlib.metadata import entry_points
 
 import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
 from facerig.errors import PluginError
-from facerig.region_model import CONFIG_FILE, WEIGHTS_FILE
+from facerig.region_model import WEIGHTS_FILE
 from facerig_plugins.pca import PCARegionModel
 
 H, W, V, N = 6, 8, 5, 40
@@ -49,20 +45,6 @@ def model(data):
     return PCARegionModel.fit(patches, verts, latent_dim=2)
 
 
-def test_shapes_and_bounds(model):
-    assert model.latent_dim == 2
-    assert model.patch_shape == (H, W)
-    assert model.vertex_count == V
-    np.testing.assert_array_equal(model.latent_bounds, [[-4.0, 4.0], [-4.0, 4.0]])
-
-
-def test_latents_are_whitened_over_the_training_frames(model, data):
-    patches, verts, _ = data
-    z = model.encode_batch(patches, verts).astype(np.float64)
-    np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-5)
-    np.testing.assert_allclose(np.cov(z.T, bias=True), np.eye(2), atol=1e-4)
-
-
 def test_recovers_the_known_two_dimensional_structure(model, data):
     patches, verts, factors = data
     z = model.encode_batch(patches, verts)
@@ -86,16 +68,6 @@ def test_encode_decode_round_trip_on_new_frames(model):
         np.testing.assert_allclose(model.encode(p, v), z, atol=1e-4)
 
 
-def test_batched_decode_equals_single_decodes_bit_for_bit(model):
-    z = np.random.default_rng(2).uniform(-4, 4, size=(7, 2)).astype(np.float32)
-    patches, verts = model.decode_batch(z)
-    assert patches.dtype == np.float32 and verts.dtype == np.float32
-    for i in range(len(z)):
-        p, v = model.decode(z[i])
-        assert np.array_equal(p, patches[i])
-        assert np.array_equal(v, verts[i])
-
-
 def test_decode_clips_patches_to_unit_range(model):
     patches, _ = model.decode_batch(np.array([[40.0, -40.0], [-40.0, 40.0]], np.float32))
     assert patches.min() >= 0.0 and patches.max() <= 1.0
@@ -109,6 +81,24 @@ def test_default_geometry_weight_balances_total_variance(data):
     assert model.geometry_weight**2 * geo_var == pytest.approx(tex_var, rel=1e-6)
     explicit = PCARegionModel.fit(patches, verts, latent_dim=2, geometry_weight=3.0)
     assert explicit.geometry_weight == 3.0
+
+
+def test_training_hook_fits_the_papers_twenty_components_capped_at_n_minus_1(data):
+    from facerig.region_model import TrainingData
+    from facerig_plugins.pca import TRAIN_LATENT_DIM
+
+    patches, verts, _ = data
+    rng = np.random.default_rng(3)  # noise: the two known factors alone have rank 2
+    u8 = np.clip(patches * 255 + rng.normal(scale=4.0, size=patches.shape), 0, 255).astype(np.uint8)
+    verts = verts + rng.normal(scale=0.1, size=verts.shape).astype(np.float32)
+    assert TRAIN_LATENT_DIM == 20
+    # The hook takes no options (no presets, one step), so it never reads the context.
+    assert PCARegionModel.from_training(TrainingData(u8, verts), ctx=None).latent_dim == 20
+    assert PCARegionModel.from_training(TrainingData(u8[:8], verts[:8]), ctx=None).latent_dim == 7
+    reference = PCARegionModel.fit(u8.astype(np.float32) / 255.0, verts, latent_dim=20)
+    hooked = PCARegionModel.from_training(TrainingData(u8, verts), ctx=None)
+    for key, value in reference._tensors().items():
+        assert np.array_equal(value, hooked._tensors()[key]), key
 
 
 def test_fitting_is_deterministic(data):
@@ -146,19 +136,6 @@ def test_fit_rejects_bad_input(data):
         PCARegionModel.fit(flat, np.repeat(verts[:1], 5, axis=0), latent_dim=2)
 
 
-def test_save_load_round_trip_is_bit_exact(model, tmp_path):
-    folder = model.save(tmp_path / "eyes")
-    config = json.loads((folder / CONFIG_FILE).read_text())
-    assert config["plugin"] == "pca" and config["class_name"] == "PCARegionModel"
-    loaded = PCARegionModel.load(folder)
-    for key, value in model._tensors().items():
-        assert np.array_equal(value, loaded._tensors()[key]), key
-    assert loaded.geometry_weight == model.geometry_weight
-    z = np.array([[1.5, -2.0], [0.0, 3.0]], np.float32)
-    for a, b in zip(model.decode_batch(z), loaded.decode_batch(z), strict=True):
-        assert np.array_equal(a, b)
-
-
 def test_truncated_weights_raise_plugin_error_naming_the_folder(model, tmp_path):
     folder = model.save(tmp_path / "mouth")
     weights = folder / WEIGHTS_FILE
@@ -188,22 +165,6 @@ def test_missing_tensor_is_named(model, tmp_path):
     save_file(tensors, str(folder / WEIGHTS_FILE))
     with pytest.raises(PluginError, match="basis_vertices"):
         PCARegionModel.load(folder)
-
-
-def test_registered_as_the_pca_entry_point():
-    (ep,) = [ep for ep in entry_points(group="facerig.regions") if ep.name == "pca"]
-    assert ep.load() is PCARegionModel
-
-
-def test_imports_numpy_only():
-    code = (
-        "import sys, facerig_plugins.pca, numpy as np;"
-        "m = facerig_plugins.pca.PCARegionModel.fit(np.random.rand(4, 2, 2, 3), np.random.rand(4, 3, 3));"
-        "m.decode(np.zeros(2));"
-        "bad = [k for k in ('torch', 'moderngl', 'zmq') if k in sys.modules];"
-        "print(bad); sys.exit(1 if bad else 0)"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_decode_saturates_outside_the_training_latents(model, data):

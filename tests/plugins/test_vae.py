@@ -1,18 +1,19 @@
-"""The ``vae`` region model: presets and parameter counts, shapes, whitening, files (no training here)."""
+"""The ``vae`` region model: presets and parameter counts, padding, encoding, bf16, bad files.
+
+What every region model must do is checked by tests/plugins/test_contract.py; the training loop by
+tests/facerig/models/test_training.py."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
 from facerig.errors import PluginError
-from facerig.region_model import CONFIG_FILE, WEIGHTS_FILE, RegionModel
+from facerig.region_model import CONFIG_FILE, WEIGHTS_FILE
 from facerig_plugins.vae import PRESETS, VAEConfig, VAERegionModel, padded_shape, parameter_count
 
 H, W, V, N = 13, 21, 7, 24  # odd sizes on purpose: the network pads and crops
@@ -58,14 +59,6 @@ def model(data):
     return m
 
 
-def test_importing_the_plugin_does_not_import_torch():
-    code = ("import sys, facerig_plugins.vae as v; assert v.VAERegionModel.plugin_name == 'vae'; "
-            "print('torch' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "False"
-
-
 @pytest.mark.parametrize("shape", [(100, 360), (380, 470)])  # the paper's eyes and mouth
 def test_paper_preset_has_about_9_6_million_parameters(shape):
     cfg = VAEConfig.preset("paper")
@@ -93,17 +86,10 @@ def test_presets_by_name_and_unknown_preset():
         dataclasses.replace(PRESETS["tiny"], texture_loss="l3").validate()
 
 
-def test_shapes_padding_and_bounds(model):
-    assert isinstance(model, RegionModel)
+def test_padding_eval_mode_and_input_errors(model):
     assert padded_shape((H, W), 3) == (16, 24)
-    assert model.latent_dim == 2 and model.patch_shape == (H, W) and model.vertex_count == V
-    np.testing.assert_array_equal(model.latent_bounds, [[-4, 4], [-4, 4]])
-    patches, verts = model.decode_batch(np.zeros((3, 2), np.float32))
-    assert patches.shape == (3, H, W, 3) and patches.dtype == np.float32
-    assert verts.shape == (3, V, 3) and verts.dtype == np.float32
-    assert patches.min() >= 0 and patches.max() <= 1
-    p1, v1 = model.decode(np.float32([1.5, -2.0]))
-    assert p1.shape == (H, W, 3) and v1.shape == (V, 3)
+    patches, _ = model.decode_batch(np.zeros((3, 2), np.float32))
+    assert patches.shape == (3, H, W, 3)  # padded inside the network, cropped back
     assert not model.net.training
     with pytest.raises(ValueError, match=r"z: expected shape \(N, 2\)"):
         model.decode_batch(np.zeros((2, 3)))
@@ -133,14 +119,24 @@ def test_discriminator_is_a_patchgan():
     assert d(torch.rand(2, 3, H, W)).shape[:2] == (2, 1)  # small patches are padded to 16
 
 
-def test_latents_are_whitened_over_the_training_frames(model, data):
+def test_encode_reads_uint8_patches_as_255ths(model, data):
     z = model.encode_batch(*data)
-    np.testing.assert_allclose(z.mean(0), 0, atol=1e-4)
-    np.testing.assert_allclose(np.cov(z, rowvar=False, bias=True), np.eye(2), atol=1e-3)
     np.testing.assert_allclose(model.encode(data[0][0], data[1][0]), z[0], atol=1e-5)
-    # uint8 patches are read as /255
     z8 = model.encode_batch((data[0] * 255 + 0.5).astype(np.uint8), data[1])
     np.testing.assert_allclose(z8, z, atol=0.05)
+
+
+def test_reduced_precision_is_bfloat16_autocast(model):
+    import torch
+
+    low = model.reduced_precision("cpu")
+    assert isinstance(low, torch.autocast) and low.fast_dtype == torch.bfloat16
+    z = np.float32([[1.0, -2.0]])
+    with low:
+        bf = model.decode_batch(z)[0]
+    exact = model.decode_batch(z)[0]
+    assert bf.dtype == np.float32 and not np.array_equal(bf, exact)  # really computed in fewer bits
+    assert np.abs(bf - exact).mean() < 0.02
 
 
 def test_rotation_keeps_latents_whitened_and_decodes_the_same_faces(model, data, tmp_path):
@@ -159,16 +155,10 @@ def test_rotation_keeps_latents_whitened_and_decodes_the_same_faces(model, data,
         turned.rotated(np.diag([1.0, 2.0]))
 
 
-def test_save_load_round_trip(model, data, tmp_path):
-    path = model.save(tmp_path / "vae")
-    cfg = json.loads((path / CONFIG_FILE).read_text())
-    assert cfg["plugin"] == "vae" and cfg["class_name"] == "VAERegionModel"
+def test_config_json_records_the_preset_and_the_network(model, tmp_path):
+    cfg = json.loads((model.save(tmp_path / "vae") / CONFIG_FILE).read_text())
     assert cfg["config"]["preset"] == "tiny" and cfg["config"]["network"]["blocks"] == 3
-    loaded = VAERegionModel.load(path)
-    z = np.float32([[0.0, 0.0], [2.0, -1.0], [-4.0, 4.0]])
-    for a, b in zip(model.decode_batch(z), loaded.decode_batch(z), strict=True):
-        np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(model.encode_batch(*data), loaded.encode_batch(*data))
+    assert VAEConfig.from_dict(cfg["config"]["network"]) == VAEConfig.preset("tiny")
 
 
 def test_wrong_shapes_and_corrupt_files_are_clear_errors(model, tmp_path):
