@@ -52,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     if args.grid_cells < 2:
         raise FacerigError("--grid-cells: need at least 2")
     logging.getLogger("facerig.runtime.server").setLevel(logging.WARNING)  # no per-second status lines here
+    logging.getLogger("facerig_controllers").setLevel(logging.WARNING)  # nor a "bound" line per pipeline
     try:
         result = bench.bench(args.head, frames=args.frames, naive_frames=args.naive_frames, device=args.device,
                              grid_cells=args.grid_cells, with_quality=not args.no_quality,

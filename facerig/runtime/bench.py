@@ -198,6 +198,8 @@ def summarise(run: RunRecord) -> dict[str, Any]:
         "frames": run.rendered,
         "frames_received": len(run.received),
         "control_messages": len(run.sent),
+        # what the sender managed (it asks for one every 2 ms; on busy cores its thread wakes late)
+        "control_interval_ms": _pct(np.diff([t for _, t in run.sent]) * 1e3, 50) if len(run.sent) > 1 else None,
         "control_messages_shown": int(np.isfinite(lat).sum()),
         "steps": len(run.step_sent),
         "steps_missed": int(np.isnan(steps).sum()),
@@ -542,7 +544,8 @@ def table(result: dict[str, Any]) -> str:
     full, naive = result["full"], result["naive"]
     rows = [("", "full", "naive")]
     for key in ("fps", "fps_rendered", "frame_ms_p50", "frame_ms_p99", "latency_ms_p50", "latency_ms_p99",
-                "step_latency_ms_p50", "step_latency_ms_p99", "steps", "pipeline_depth", "region_updates_per_frame"):
+                "step_latency_ms_p50", "step_latency_ms_p99", "steps", "control_interval_ms", "pipeline_depth",
+                "region_updates_per_frame"):
         rows.append((key, full[key], naive[key]))
     for key in full["stages"]:
         rows.append((key, full["stages"][key], naive["stages"][key]))

@@ -42,7 +42,7 @@ def test_latency_runs_from_each_messages_own_send_stamp_to_the_first_received_fr
     np.testing.assert_allclose(lat[:4], [50.0, 40.0, 60.0, 50.0])
     assert np.isnan(lat[4])  # message 5: no received frame shows it
     s = bench.summarise(_record(sent=sent, received=received))
-    assert s["control_messages"] == 5 and s["control_messages_shown"] == 4
+    assert s["control_messages"] == 5 and s["control_messages_shown"] == 4 and s["control_interval_ms"] == 10.0
     assert s["latency_ms_p50"] == 50.0 and s["latency_ms_p99"] == pytest.approx(59.7)
     # A frame that was dropped on the way: the next received frame is the first to show the message.
     np.testing.assert_allclose(bench.shown_latencies_ms([(2, 0.010)], [(0.080, 1, 4)]), [70.0])
