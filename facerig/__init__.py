@@ -6,7 +6,7 @@ The flow is one direction: controllers -> control state -> region models -> comp
 What plugin authors import is re-exported here, so it has one stable path whatever the package's
 inside looks like::
 
-    from facerig import RegionModel          # facerig.regions entry points
+    from facerig import RegionModel, TrainingData, TrainingContext   # facerig.regions
     from facerig import Controller, ControlEvent, ControllerContext   # facerig.controllers
     from facerig import Sink, Frame, Topology                         # facerig.sinks
 
@@ -25,6 +25,9 @@ _PUBLIC = {
     "RegionModel": "facerig.region_model",
     "check_training_data": "facerig.region_model",
     "check_rotation": "facerig.region_model",
+    "TrainingData": "facerig.region_model",
+    "TrainingContext": "facerig.region_model",
+    "TrainingError": "facerig.region_model",
     "Controller": "facerig.control.source",
     "ControllerContext": "facerig.control.source",
     "ControlTarget": "facerig.control.source",
@@ -37,7 +40,8 @@ _PUBLIC = {
 }
 
 __all__ = [  # the same names as _PUBLIC (a test checks), spelled out for linters and type checkers
-    "__version__", "RegionModel", "check_training_data", "check_rotation", "Controller", "ControllerContext",
+    "__version__", "RegionModel", "check_training_data", "check_rotation", "TrainingData", "TrainingContext",
+    "TrainingError", "Controller", "ControllerContext",
     "ControlTarget", "ControlEvent", "Sink", "Frame", "Topology", "FacerigError", "PluginError",
 ]
 
@@ -45,7 +49,14 @@ if TYPE_CHECKING:
     from facerig.control.source import Controller, ControllerContext, ControlTarget
     from facerig.control.state import ControlEvent
     from facerig.errors import FacerigError, PluginError
-    from facerig.region_model import RegionModel, check_rotation, check_training_data
+    from facerig.region_model import (
+        RegionModel,
+        TrainingContext,
+        TrainingData,
+        TrainingError,
+        check_rotation,
+        check_training_data,
+    )
     from facerig.sinks.base import Frame, Sink, Topology
 
 

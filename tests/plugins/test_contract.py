@@ -28,11 +28,11 @@ from typing import Any, ClassVar
 import numpy as np
 import pytest
 from safetensors.numpy import load_file
-from synthetic_dataset import N_TRAIN, N_VAL, ROI, make_dataset
 
 from facerig.head import load_head
 from facerig.region_model import CONFIG_FILE, WEIGHTS_FILE, RegionModel
 from facerig.registry import REGIONS, Registry, load_region_models
+from synthetic_dataset import N_TRAIN, N_VAL, ROI, make_dataset
 
 FAKE_SITE = Path(__file__).parents[1] / "fixtures" / "fake_site"
 HEAVY = ("torch", "scipy", "matplotlib", "moderngl", "zmq")  # what listing plugins must not import

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from safetensors.numpy import save_file
-from synthetic_dataset import N_TRAIN, ROI, make_dataset
 
 from facerig.errors import FacerigError
 from facerig.models.training import CHECKPOINT_FILE, TRAIN_DIR, TrainingError, load_checkpoint, train_region
 from facerig.region_model import RegionModel
+from synthetic_dataset import N_TRAIN, ROI, make_dataset
 
 
 @pytest.fixture(scope="module")
