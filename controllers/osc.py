@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from facerig import ControlEvent, Controller, ControllerContext, FacerigError
+from facerig.control.mixer import check_source_name
 from facerig.control.source import parse_host_port
 from facerig.wire import control as wire_control
 from facerig.wire import osc as wire
@@ -33,7 +34,7 @@ log = logging.getLogger(__name__)
 
 PREFIX = "facerig"
 #: Address families of SPEC §5 that later versions build; until then they count as unknown addresses.
-NOT_BUILT_YET = frozenset({"preset", "clip", "record", "source"})
+NOT_BUILT_YET = frozenset({"preset", "clip", "record"})
 POLL_S = 0.2  # socket timeout: how soon loops notice ``stopping`` when no wake-up reaches them
 
 
@@ -49,12 +50,17 @@ class SetSmoothing:
 
 
 @dataclass(frozen=True)
+class SetSource:
+    source: str  # the source to put first in the mixer's priority, or "latest"
+
+
+@dataclass(frozen=True)
 class Reply:
     address: str
     args: tuple[Any, ...] = ()
 
 
-Action = SetAxes | SetSmoothing | Reply
+Action = SetAxes | SetSmoothing | SetSource | Reply
 
 
 class RouteError(ValueError):
@@ -93,6 +99,7 @@ class OSCRouter:
         # /facerig/<name>: arguments are checked by the handler; ping and status ignore any.
         self._globals: dict[str, Callable[[tuple[Any, ...]], Action]] = {
             "smoothing": self._smoothing,
+            "source": self._source,
             "ping": lambda args: Reply(f"/{PREFIX}/pong"),
             "status": self._status_reply,
         }
@@ -135,6 +142,15 @@ class OSCRouter:
             return SetSmoothing(wire_control.check_smoothing(args[0]))
         except wire_control.ControlDecodeError as e:
             raise RouteError(e.reason, e.detail) from None
+
+    @staticmethod
+    def _source(args: tuple[Any, ...]) -> SetSource:
+        if len(args) != 1:
+            raise RouteError("wrong_arg_count", f"/{PREFIX}/source takes 1 argument, got {len(args)}")
+        try:
+            return SetSource(check_source_name(args[0]))
+        except ValueError as e:
+            raise RouteError("bad_value", str(e)) from None
 
     def _status_reply(self, args: tuple[Any, ...]) -> Reply:
         try:
@@ -211,6 +227,8 @@ class OSCController(Controller):
                 groups.setdefault(msg.timetag if self.bundle_timetags else None, []).extend(action.axes)
             elif isinstance(action, SetSmoothing):
                 self.context.target.set_smoothing(action.time_constant)
+            elif isinstance(action, SetSource):
+                self.context.target.set_priority(action.source)
             else:
                 self._reply(reply, action)
         if not groups:

@@ -31,6 +31,8 @@ class ControlTarget(Protocol):
 
     def set_smoothing(self, time_constant: float) -> None: ...
 
+    def set_priority(self, source: str) -> None: ...
+
 
 @dataclass(frozen=True)
 class ControllerContext:

@@ -1,7 +1,8 @@
 """Control state: what every controller writes and what the render loop reads once per frame.
 
 Controllers turn their messages into :class:`ControlEvent` values and hand them to
-:meth:`ControlState.apply`; the newest value wins per axis.  The loop calls :meth:`ControlState.snapshot`
+:meth:`ControlState.apply`; the mixer (:mod:`facerig.control.mixer`) decides whose values a region shows
+(by default the newest value wins per axis).  The loop calls :meth:`ControlState.snapshot`
 once per frame, which advances a per-axis One Euro filter (the smoothing of SPEC §5) and returns an
 immutable :class:`ControlSnapshot`.  All locking lives here, so controllers stay lock-free.
 """
@@ -17,6 +18,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from facerig.control.mixer import Mixer, MixerConfig
 
 
 @dataclass(frozen=True)
@@ -106,6 +109,7 @@ class ControlState:
         bounds: Mapping[str, np.ndarray],
         smoothing: SmoothingConfig | None = None,
         clock=time.time,
+        mixer: MixerConfig | None = None,
     ) -> None:
         self._lock = threading.Lock()
         self._clock = clock
@@ -114,6 +118,7 @@ class ControlState:
         self._time_constant = self._smoothing.time_constant
         self._targets = {k: np.clip(0.0, b[:, 0], b[:, 1]) for k, b in self._bounds.items()}
         self._filters = {k: OneEuro(v, self._smoothing) for k, v in self._targets.items()}
+        self._mixer = Mixer(mixer or MixerConfig(), self._targets)
         self._last_snapshot_t: float | None = None
         self._applied = 0
         self._control_seq = 0
@@ -138,6 +143,16 @@ class ControlState:
         with self._lock:
             self._time_constant = float(time_constant)
 
+    def set_priority(self, source: str) -> None:
+        """Put ``source`` first in the mixer's priority order (``latest``: the newest message wins)."""
+        with self._lock:
+            self._mixer.set_priority(source)
+
+    def mixer_status(self) -> dict[str, object]:
+        """Mode, priority, which source holds each region, and each source's count and last-message age."""
+        with self._lock:
+            return self._mixer.status(self._clock())
+
     def apply(self, event: ControlEvent, at: float | None = None) -> None:
         """Apply ``event`` now, or at Unix time ``at`` (bundle time tags) without blocking the caller."""
         with self._lock:
@@ -150,11 +165,16 @@ class ControlState:
             self._apply_locked(event)
 
     def _apply_locked(self, event: ControlEvent) -> None:
-        for region, axis, value in event.axes:
+        for region, axis, _ in event.axes:
             b = self._bounds.get(region)
             if b is None or not 0 <= axis < len(b):
                 raise KeyError(f"no latent axis {axis} in region {region!r}")
-            self._targets[region][axis] = min(max(float(value), b[axis, 0]), b[axis, 1])
+        mixer, now = self._mixer, self._clock()
+        mixer.note(event.source, now)
+        for region, axis, value in event.axes:
+            b = self._bounds[region]
+            clamped = min(max(mixer.scale(event.source, float(value)), b[axis, 0]), b[axis, 1])
+            mixer.write(event.source, region, axis, clamped, self._targets, now)
         self._applied += 1
         self._control_seq = event.seq if event.seq is not None else self._applied
         self._control_t = event.t if event.t is not None else event.received
@@ -165,6 +185,7 @@ class ControlState:
             now = self._clock() if now is None else now
             while self._scheduled and self._scheduled[0][0] <= now:
                 self._apply_locked(heapq.heappop(self._scheduled)[2])
+            self._mixer.resolve(self._targets, now)
             dt = 0.0 if self._last_snapshot_t is None else max(0.0, now - self._last_snapshot_t)
             self._last_snapshot_t = now
             latents = {

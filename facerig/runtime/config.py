@@ -12,6 +12,7 @@ from typing import Any
 from facerig.compose.compositor import BlendOptions
 from facerig.compose.pipeline import DecodeOptions
 from facerig.config import from_table, read_toml
+from facerig.control.mixer import MixerConfig
 from facerig.control.state import SmoothingConfig
 from facerig.registry import CONTROLLERS, SINKS
 
@@ -90,6 +91,7 @@ class ServeConfig:
     status_interval_s: float = 1.0
     endpoints: EndpointsConfig = field(default_factory=EndpointsConfig)
     smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
+    mixer: MixerConfig = field(default_factory=MixerConfig)
     osc: OSCOptions = field(default_factory=OSCOptions)
     sinks: SinkOptions = field(default_factory=SinkOptions)
     render: RenderOptions = field(default_factory=RenderOptions)

@@ -69,7 +69,7 @@ class Server:
         self.registry = registry
         self.models = load_region_models(head, registry)
         bounds = {name: m.latent_bounds for name, m in self.models.items()}
-        self.control = ControlState(bounds, config.smoothing)
+        self.control = ControlState(bounds, config.smoothing, mixer=config.mixer)
         self.compositor = Compositor.for_head(head, config.blend)
         self.preparer = Preparer(self.compositor, {n: ExactSource(m, self.compositor, n) for n, m in self.models.items()})
         self.controllers: list[Controller] = []
@@ -372,6 +372,7 @@ class Server:
             "pipeline_depth": self.config.pipeline_depth,
             "sinks": {x.name: x.stats() for x in self.sinks},
             "sources": {c.name: c.stats() for c in self.controllers},
+            "mixer": self.control.mixer_status(),
         }
         with self._status_lock:
             self._status = status
@@ -388,4 +389,11 @@ class Server:
         bad = " ".join(f"{k}={v.get('bad', 0)}" for k, v in st.get("sources", {}).items()) or "-"
         return (f"fps {st.get('fps', 0):5.1f} | frame {st.get('frame_ms_p50', 0):5.1f} ms "
                 f"(p99 {st.get('frame_ms_p99', 0):5.1f}) | latency {'-' if lat is None else f'{lat:.1f} ms'} "
-                f"| dropped {drops} | bad {bad}")
+                f"| dropped {drops} | bad {bad}{_holders(st.get('mixer'))}")
+
+
+def _holders(mixer: dict[str, Any] | None) -> str:
+    """`` | held eyes=osc mouth=midi`` when the mixer's priority rule is on (else every source writes)."""
+    if not mixer or mixer.get("mode") != "priority":
+        return ""
+    return " | held " + " ".join(f"{r}={h or '-'}" for r, h in mixer.get("holders", {}).items())

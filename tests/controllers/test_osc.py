@@ -76,7 +76,9 @@ BAD_MESSAGES = [
     (msg("/facerig/preset/smile"), "unknown_address"),
     (msg("/facerig/clip/play", "walk"), "unknown_address"),
     (msg("/facerig/record/start"), "unknown_address"),
-    (msg("/facerig/source", "osc"), "unknown_address"),
+    (msg("/facerig/source"), "wrong_arg_count"),
+    (msg("/facerig/source", "a b"), "bad_value"),
+    (msg("/facerig/source", 3), "bad_value"),
     (msg("/facerig/smoothing", -0.5), "bad_smoothing"),
     (msg("/facerig/smoothing", "x"), "wrong_type"),
     (msg("/facerig/smoothing"), "wrong_arg_count"),
@@ -113,6 +115,15 @@ def test_smoothing_sets_the_time_constant():
     assert state.time_constant == pytest.approx(0.05)  # OSC floats are 32-bit
     feed(ctrl, msg("/facerig/smoothing", 0))
     assert state.time_constant == 0.0
+
+
+def test_source_sets_the_mixer_priority():
+    ctrl, state = make()
+    feed(ctrl, msg("/facerig/source", "midi"))
+    assert state.mixer_status()["mode"] == "priority" and state.mixer_status()["priority"] == ["midi"]
+    feed(ctrl, msg("/facerig/source", "latest"))
+    assert state.mixer_status()["mode"] == "latest"
+    assert ctrl.stats()["bad"] == 0
 
 
 def test_ping_and_status_reply():
@@ -204,7 +215,8 @@ def test_bundle_time_tags_schedule_without_blocking(monkeypatch):
 
     with monkeypatch.context() as m:  # every way this thread could wait for the time tag
         m.setattr(time, "sleep", refuse_here(time.sleep))
-        for cls, name in ((threading.Event, "wait"), (threading.Condition, "wait"), (threading.Condition, "wait_for")):
+        for cls, name in ((threading.Event, "wait"), (threading.Condition, "wait"),
+                          (threading.Condition, "wait_for")):
             m.setattr(cls, name, refuse_here(getattr(cls, name)))
         feed(ctrl, osc.encode_bundle([msg("/facerig/eyes/xy", 1.0, 1.0)], at=now[0] + 5.0), now=now[0])
         feed(ctrl, osc.encode_bundle([msg("/facerig/mouth/x", 2.0)]), now=now[0])  # immediate
