@@ -61,6 +61,8 @@ from facerig.region_model import RegionModel, TrainingContext, TrainingData, che
 
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
 _EIG_FLOOR = 1e-10  # whitening: covariance eigenvalues below this (relative) are lifted to it
+_FLOAT16_MIN_VALUES = 1 << 14  # store_float16: weight tensors of fewer values stay float32 (see there)
+_FLOAT16_MAX = 65504.0  # store_float16: a weight tensor with larger values stays float32
 
 
 @dataclass(frozen=True)
@@ -362,6 +364,15 @@ class VAERegionModel(RegionModel):
     presets = tuple(PRESETS)
     trains_in_epochs = True
     distributed_training = True
+    #: Store the large weight tensors (conv and linear, at least 16,384 values: ~98% of the bytes) as
+    #: float16, upcast to float32 on load: half the file.  The small ones stay float32 at no real cost:
+    #: they are the shallow full-resolution layers (all tensors in float16 moved the demo mouth's eval PSNR
+    #: by 0.003 dB, ``to_rgb`` alone by 0.0016; with the small ones kept, 0.0003), and so do biases, norms
+    #: and the whitening.  Off by default (a saved model decodes bit for bit as trained); the demo head
+    #: sets it to stay within SPEC §3's 20 MB.  A loaded model keeps the precision it was stored in.
+    #: Files stay format_version 1: safetensors records each tensor's dtype and ``load_state_dict`` casts,
+    #: so earlier facerig versions read these files correctly too.
+    store_float16 = False
 
     def __init__(self, config: VAEConfig, patch_shape: tuple[int, int], vertex_count: int,
                  vertex_mean: np.ndarray, vertex_std: float, preset: str | None = None) -> None:
@@ -534,6 +545,11 @@ class VAERegionModel(RegionModel):
 
     def _tensors(self) -> dict[str, np.ndarray]:
         out = {f"net.{k}": v.detach().cpu().numpy().reshape(v.shape or (1,)) for k, v in self.net.state_dict().items()}
+        if self.store_float16:
+            for k, v in out.items():
+                if (v.ndim >= 2 and v.size >= _FLOAT16_MIN_VALUES and v.dtype == np.float32
+                        and np.abs(v).max() <= _FLOAT16_MAX):
+                    out[k] = v.astype(np.float16)
         out["vertex_mean"] = self.vertex_mean
         out["latent_mean"] = self.latent_mean
         out["whiten"] = self.whiten
@@ -581,7 +597,10 @@ class VAERegionModel(RegionModel):
         extra = sorted(k for k in tensors if k.startswith("net.") and k[4:] not in state)
         if extra:
             raise ValueError(f"{extra[0]}: unexpected tensor (not part of this network)")
-        model.net.load_state_dict({k: torch.from_numpy(np.array(tensors[f"net.{k}"])) for k in state})
+        saved = {k: tensors[f"net.{k}"] for k in state}
+        model.store_float16 = any(a.dtype == np.float16 for a in saved.values())
+        upcast = {k: a.astype(np.float32) if a.dtype == np.float16 else np.array(a) for k, a in saved.items()}
+        model.net.load_state_dict({k: torch.from_numpy(a) for k, a in upcast.items()})
         model.net.eval()
         return model
 

@@ -139,12 +139,14 @@ def test_dataset_from_the_virtual_capture_trains_vaes_into_the_head(tmp_path):
     assert [f.split for f in manifest.frames].count("val") == 16 // build.VAL_EVERY
     train = load_region_frames(ds, "mouth", "train")
     assert train["patches"].dtype == np.uint8 and len(train["patches"]) == 16 - 16 // build.VAL_EVERY
-    train_demo_vae(ds, head_dir, preset="tiny", epochs=1, progress=False)
+    # The cpu preset: its tensors are large enough to be stored as float16 (tiny's are not).
+    train_demo_vae(ds, head_dir, preset="cpu", epochs=1, progress=False)
     head = load_head(head_dir)
     assert {r.plugin for r in head.regions} == {"vae"}
     assert (head_dir / "regions" / "mouth_pca" / "model.safetensors").is_file()  # the PCA models kept aside
     assert not (head_dir / ".train").exists()  # checkpoints stay out of the head
     models = load_region_models(head, Registry())
+    assert all(m.store_float16 for m in models.values())  # stored as the committed demo head is
     patch, verts = models["eyes"].decode(np.float32([1.0, -1.0]))
     assert patch.shape == (head.region("eyes").roi[3], head.region("eyes").roi[2], 3) and np.isfinite(verts).all()
 
@@ -154,9 +156,14 @@ def test_committed_demo_head_loads_and_decodes():
 
     head = load_head(demo_head_path())
     assert [r.name for r in head.regions] == ["eyes", "mouth"]
-    total = sum(p.stat().st_size for p in demo_head_path().rglob("*") if p.is_file())
-    assert total < 25_000_000  # two VAEs of the cpu preset (~18 MB) and the PCA models beside them
-    for name, model in load_region_models(head, Registry()).items():
+    root = demo_head_path()
+    files = {p.relative_to(root): p.stat().st_size for p in root.rglob("*") if p.is_file()}
+    # SPEC §3: committed demo-head assets, 20 MB at most in all.  Two cpu-preset VAEs stored in float16
+    # (~9.6 MB), the PCA models beside them (~3 MB), mesh and texture: ~12.8 MB.
+    assert sum(files.values()) <= 20_000_000, sorted(files.items(), key=lambda kv: -kv[1])
+    models = load_region_models(head, Registry())
+    assert all(m.store_float16 for m in models.values())
+    for name, model in models.items():
         patches, verts = model.decode_batch(np.array([[0, 0], [-3, 3], [4, -4]], np.float32))
         roi = head.region(name).roi
         assert patches.shape == (3, roi[3], roi[2], 3)
