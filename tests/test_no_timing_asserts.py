@@ -48,7 +48,7 @@ def _targets(node: ast.AST) -> list[str]:
 
 
 def _own_nodes(scope: ast.AST) -> list[ast.AST]:
-    """The scope's nodes: a function's whole body (closures share its names); the module's outside functions."""
+    """A scope's nodes: a function's whole body (closures share its names), the module's outside functions."""
     if not isinstance(scope, ast.Module):
         return list(ast.walk(scope))
     out, todo = [], list(ast.iter_child_nodes(scope))
@@ -62,7 +62,8 @@ def _own_nodes(scope: ast.AST) -> list[ast.AST]:
 
 
 def _names_hang_guard(node: ast.AST) -> bool:
-    return any(HANG_GUARD in (getattr(n, "id", "") or getattr(n, "attr", "") or "").lower() for n in ast.walk(node))
+    names = (getattr(n, "id", None) or getattr(n, "attr", None) or "" for n in ast.walk(node))
+    return any(HANG_GUARD in name.lower() for name in names)
 
 
 def _fails(body: list[ast.stmt]) -> bool:
@@ -124,16 +125,16 @@ def timing_asserts(source: str, filename: str = "<test>") -> list[int]:
                         pairs = [(n.target, n.value)]
                     elif isinstance(n, (ast.For, ast.comprehension)):
                         pairs = [(n.target, n.iter)]
-                    elif (isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr in _COLLECT
-                          and n.args):
+                    elif (isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute)
+                          and n.func.attr in _COLLECT and n.args):
                         pairs = [(n.func.value, a) for a in n.args]
                     else:
                         continue
                     for target, value in pairs:
                         if clocked(value, tainted):
                             tainted.update(_targets(target))
-            if isinstance(scope, (ast.FunctionDef, ast.AsyncFunctionDef)) and any(
-                    isinstance(n, ast.Return) and n.value is not None and clocked(n.value, tainted) for n in nodes):
+            returns = [n.value for n in nodes if isinstance(n, ast.Return) and n.value is not None]
+            if not isinstance(scope, ast.Module) and any(clocked(r, tainted) for r in returns):
                 clock_calls.add(scope.name)
             for n in nodes:
                 if isinstance(n, ast.Assert):
@@ -162,7 +163,8 @@ def test_no_test_asserts_a_duration():
     "import time\ndef t():\n    t0 = time.monotonic()\n    stop()\n    elapsed = time.monotonic() - t0\n"
     "    assert elapsed < 1.0\n",
     # inline, with an alias
-    "import time as clock\ndef t():\n    t0 = clock.perf_counter()\n    f()\n    assert clock.perf_counter() - t0 < 5\n",
+    "import time as clock\ndef t():\n    t0 = clock.perf_counter()\n    f()\n"
+    "    assert clock.perf_counter() - t0 < 5\n",
     # a median of collected timings
     "import time\nimport numpy as np\ndef t():\n    times = []\n    for _ in range(30):\n"
     "        t0 = time.perf_counter()\n        f()\n        times.append(time.perf_counter() - t0)\n"
@@ -186,7 +188,8 @@ def test_the_check_catches_duration_asserts(source):
 
 @pytest.mark.parametrize("source", [
     # polling for an event with a deadline, then asserting the event
-    "import time\ndef t():\n    deadline = time.monotonic() + 60\n    while not done() and time.monotonic() < deadline:\n"
+    "import time\ndef t():\n    deadline = time.monotonic() + 60\n"
+    "    while not done() and time.monotonic() < deadline:\n"
     "        time.sleep(0.01)\n    assert done()\n",
     # an explicit hang guard
     "import time\ndef t():\n    hang_guard_deadline = time.monotonic() + 60\n    wait()\n"
@@ -194,7 +197,8 @@ def test_the_check_catches_duration_asserts(source):
     # clock readings used as data, not asserted
     "import time\ndef t():\n    frame = make(t=time.time())\n    assert frame.seq == 1\n",
     # a name that is clocked in another function only
-    "import time\ndef a():\n    x = time.monotonic()\n    return None\ndef b():\n    x = 3\n    assert x < 5\n",
+    "import time\ndef a():\n    x = time.monotonic()\n    return None\n"
+    "def b():\n    x = 3\n    assert x < 5\n",
 ])
 def test_the_check_lets_waits_and_other_asserts_through(source):
     assert timing_asserts(source) == []

@@ -27,7 +27,8 @@ from helpers import free_port
 pytestmark = pytest.mark.gl
 
 
-def start_server(head: Path, *extra: str, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, int, str]:
+def start_server(head: Path, *extra: str,
+                 env: dict[str, str] | None = None) -> tuple[subprocess.Popen, int, str]:
     osc = free_port()
     pub = f"tcp://127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "facerig", "serve", "--head", str(head), "--osc", f"127.0.0.1:{osc}",

@@ -155,7 +155,7 @@ def test_closing_during_a_grid_build_cancels_it(synthetic_head, tmp_path, caplog
     """close() during a first-run grid build cancels the build (polled after every small batch) instead of
     waiting for it: the build thread has ended when close() returns (close waits 30 s at most, the build
     would take minutes), nothing half-built is cached, decoding stays exact, and the cancel is logged."""
-    server = _server(synthetic_head, tmp_path, cells=400)  # 160,000 decodes per region: minutes if not cancelled
+    server = _server(synthetic_head, tmp_path, cells=400)  # 160,000 decodes a region: minutes, uncancelled
     in_grid = []
     for model in server.models.values():
         def counting(z, decode=model.decode_batch):
