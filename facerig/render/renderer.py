@@ -7,12 +7,18 @@ in stream order without a flip copy.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+from typing import Any, TypeVar
+
 import numpy as np
 
 from facerig.geom.mesh import vertex_normals
 from facerig.geom.projection import look_at, perspective
 from facerig.head import CameraSpec
 from facerig.render.gl import create_context, renderer_name
+
+T = TypeVar("T")
 
 VERTEX_SHADER = """
 #version 330
@@ -52,6 +58,22 @@ void main() {
 """
 
 
+def _current(method: Callable[..., T]) -> Callable[..., T]:
+    """Run a Renderer method with its own GL context current.  GL calls go to whichever context is
+    current in the thread, so without this two renderers in one thread (two servers, a server and a
+    figure script) write into each other's textures and framebuffers.
+
+    The context is made current and left so (moderngl's ``with ctx:`` would also restore the previous
+    one on exit, which does not nest: an inner exit leaves no context current)."""
+
+    @functools.wraps(method)
+    def run(self: Renderer, *args: Any, **kwargs: Any) -> T:
+        self.ctx.__enter__()
+        return method(self, *args, **kwargs)
+
+    return run
+
+
 class Renderer:
     """Draws one mesh with one texture from the head's camera into an offscreen framebuffer."""
 
@@ -66,6 +88,7 @@ class Renderer:
         ctx=None,
     ) -> None:
         self.ctx = ctx or create_context()
+        self.ctx.__enter__()  # current for what follows (a context handed in may not be)
         # The framebuffer bound before us; bound again on release so the context never keeps a deleted
         # framebuffer bound (creating the next framebuffer would then fail with GL_INVALID_OPERATION).
         self._previous_fbo = self.ctx.fbo if self.ctx.fbo is not None else self.ctx.detect_framebuffer(0)
@@ -100,6 +123,7 @@ class Renderer:
     def gl_renderer(self) -> str:
         return renderer_name(self.ctx)
 
+    @_current
     def set_camera(self, camera: CameraSpec) -> None:
         view = look_at(np.array(camera.position, float), np.array(camera.target, float), np.array(camera.up, float))
         proj = perspective(camera.fov_y_deg, self.width / self.height, camera.near, camera.far)
@@ -108,6 +132,7 @@ class Renderer:
         self.program["mvp"].write(mvp.T.astype("f4").tobytes())
         self.program["model_view"].write(view.T.astype("f4").tobytes())
 
+    @_current
     def set_texture(self, texture: np.ndarray) -> None:
         """Upload an (H, W, 3) uint8 texture, top row first; re-uses the GL texture when sizes match."""
         h, w = texture.shape[:2]
@@ -128,6 +153,7 @@ class Renderer:
         x, y, w, h = roi
         self.set_texture_patch(texture[y : y + h, x : x + w], x, y)
 
+    @_current
     def set_texture_patch(self, texels: np.ndarray, x: int, y: int) -> None:
         """Upload an (h, w, 3) uint8 patch with its top-left corner at texel (x, y); mipmaps wait for
         :meth:`finish_texture`, so several patches share one rebuild."""
@@ -135,9 +161,11 @@ class Renderer:
         data = np.ascontiguousarray(texels[..., :3], dtype=np.uint8)
         self.texture.write(data, viewport=(x, y, w, h))
 
+    @_current
     def finish_texture(self) -> None:
         self.texture.build_mipmaps()
 
+    @_current
     def draw(self, vertices: np.ndarray) -> None:
         """Draw ``vertices`` (V, 3) with the current texture into the framebuffer (no readback yet)."""
         if self.texture is None:
@@ -155,6 +183,7 @@ class Renderer:
         # resolve and copy (the readback would wait for it anyway: no throughput is lost).
         self.ctx.finish()
 
+    @_current
     def read(self, out: np.ndarray | None = None) -> np.ndarray:
         """Resolve (MSAA) and read the last drawn frame -> (H, W, 3) uint8, top row first.
 
@@ -171,6 +200,7 @@ class Renderer:
         self.draw(vertices)
         return self.read(out)
 
+    @_current
     def release(self) -> None:
         self._previous_fbo.use()
         for obj in (self.vao, self.vbo, self.uvbo, self.ibo, self.fbo, self.texture):

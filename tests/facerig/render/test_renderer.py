@@ -3,7 +3,7 @@
 import numpy as np
 
 from facerig.geom.projection import look_at, perspective
-from facerig.head import CameraSpec, load_head
+from facerig.head import CameraSpec, demo_head_path, load_head
 from facerig.render.renderer import Renderer
 
 
@@ -54,3 +54,21 @@ def test_renderers_can_come_and_go_on_one_context(synthetic_head, gl_context):
         r.render(head.vertices)
         r.release()
         assert gl_context.error == "GL_NO_ERROR"
+
+
+def test_two_renderers_in_one_thread_keep_to_their_own_context():
+    """GL calls go to the thread's current context: each renderer must make its own current."""
+    head = load_head(demo_head_path())
+    v = head.vertices.astype(np.float32)
+    r1 = Renderer(head.triangles, head.uvs, head.spec.camera, (64, 64), background=(1, 0, 0))
+    r1.set_texture(head.texture)
+    first = r1.render(v).copy()
+    r2 = Renderer(head.triangles, head.uvs, head.spec.camera, (64, 64), background=(0, 0, 1))
+    r2.set_texture(head.texture)
+    second = r2.render(v).copy()
+    r1.set_texture(np.zeros_like(head.texture))  # r2's context was current until now
+    assert not np.array_equal(r1.render(v), first)  # r1's own texture changed ...
+    assert np.array_equal(r2.render(v), second)  # ... and r2's did not
+    assert tuple(r1.render(v)[0, 0]) == (255, 0, 0) and tuple(r2.read()[0, 0]) == (0, 0, 255)
+    r1.release()
+    r2.release()
