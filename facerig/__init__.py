@@ -31,6 +31,8 @@ _PUBLIC = {
     "Controller": "facerig.control.source",
     "ControllerContext": "facerig.control.source",
     "ControlTarget": "facerig.control.source",
+    "ShowTarget": "facerig.control.source",
+    "ShowError": "facerig.control.source",
     "ControlEvent": "facerig.control.state",
     "Sink": "facerig.sinks.base",
     "Frame": "facerig.sinks.base",
@@ -42,11 +44,11 @@ _PUBLIC = {
 __all__ = [  # the same names as _PUBLIC (a test checks), spelled out for linters and type checkers
     "__version__", "RegionModel", "check_training_data", "check_rotation", "TrainingData", "TrainingContext",
     "TrainingError", "Controller", "ControllerContext",
-    "ControlTarget", "ControlEvent", "Sink", "Frame", "Topology", "FacerigError", "PluginError",
+    "ControlTarget", "ShowTarget", "ShowError", "ControlEvent", "Sink", "Frame", "Topology", "FacerigError", "PluginError",
 ]
 
 if TYPE_CHECKING:
-    from facerig.control.source import Controller, ControllerContext, ControlTarget
+    from facerig.control.source import Controller, ControllerContext, ControlTarget, ShowError, ShowTarget
     from facerig.control.state import ControlEvent
     from facerig.errors import FacerigError, PluginError
     from facerig.region_model import (

@@ -34,10 +34,60 @@ class ControlTarget(Protocol):
     def set_priority(self, source: str) -> None: ...
 
 
+class ShowError(ValueError):
+    """A show command that cannot be carried out (unknown preset, clip or cue; a bad name; a take that
+    cannot be written).  ``reason`` is the counter a controller drops it under; the show goes on."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+class ShowTarget(Protocol):
+    """What controllers may ask of the show folder (presets, clips, cues, takes; SPEC §5, issue 11).
+
+    Every call returns at once (no file or clock waits on the caller's thread) and raises
+    :class:`ShowError` for input it cannot act on.  ``velocity`` (0..1, from a MIDI pad) may scale a
+    transition where the show's mapping asks for it.
+    """
+
+    def preset_recall(self, name: str, seconds: float | None = None, velocity: float | None = None) -> None: ...
+
+    def preset_save(self, name: str) -> None: ...
+
+    def clip_play(self, name: str, loop: bool = False, velocity: float | None = None) -> None: ...
+
+    def clip_stop(self) -> None: ...
+
+    def clip_speed(self, speed: float) -> None: ...
+
+    def record_start(self, name: str | None = None) -> str: ...
+
+    def record_stop(self) -> None: ...
+
+    def cue_go(self, number: str | None = None) -> None: ...  # None: the next cue
+
+    def cue_stop(self, number: str | None = None) -> None: ...
+
+    def cue_resume(self, number: str | None = None) -> None: ...
+
+    def cue_load(self, number: str) -> None: ...
+
+    def all_off(self) -> None: ...
+
+    def reset(self) -> None: ...
+
+    def timecode(self, seconds: float) -> None: ...  # MIDI Time Code: the show's timeline clock
+
+    def names(self) -> dict[str, list[str]]: ...  # {"presets": [...], "clips": [...], "cues": [...]}
+
+
 @dataclass(frozen=True)
 class ControllerContext:
     target: ControlTarget
     status: Callable[[], dict[str, Any]] = field(default=lambda: {})
+    show: ShowTarget | None = None  # None: no show folder; show commands are counted as unavailable
 
 
 class Controller(ABC):
