@@ -16,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from waiting import HANG_GUARD_S
 
 from facerig.geom.projection import look_at, perspective
 from facerig.head import demo_head_path, load_head
 from facerig.tools.send import send
 from facerig.tools.tap import tap
 from helpers import free_port
+from waiting import HANG_GUARD_S
 
 pytestmark = pytest.mark.gl
 

@@ -10,13 +10,13 @@ import threading
 import time
 
 import pytest
-from waiting import returns, wait_for
 
 from facerig.control.source import ControllerContext
 from facerig.control.state import ControlState, SmoothingConfig
 from facerig.errors import FacerigError
 from facerig.wire import osc
 from facerig_controllers.osc import OSCController
+from waiting import returns, wait_for
 
 BOUNDS = {"eyes": [[-4, 4], [-4, 4]], "mouth": [[-4, 4], [-4, 4]]}
 

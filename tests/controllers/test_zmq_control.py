@@ -7,12 +7,12 @@ import sys
 import msgpack
 import pytest
 import zmq
-from waiting import returns, wait_for
 
 from facerig.control.source import ControllerContext
 from facerig.control.state import ControlState, SmoothingConfig
 from facerig.errors import FacerigError
 from facerig_controllers.zmq_control import ZMQPullController, ZMQSubController
+from waiting import returns, wait_for
 
 BOUNDS = {"eyes": [[-4, 4], [-4, 4]], "mouth": [[-4, 4], [-4, 4]]}
 

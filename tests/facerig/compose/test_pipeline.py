@@ -7,7 +7,6 @@ import threading
 
 import numpy as np
 import pytest
-from waiting import returns, wait_for
 
 from facerig.compose.pipeline import DecodeOptions, ExactSource
 from facerig.control.state import ControlEvent, SmoothingConfig
@@ -16,6 +15,7 @@ from facerig.registry import Registry
 from facerig.runtime.config import EndpointsConfig, ServeConfig
 from facerig.runtime.server import Server
 from helpers import list_sink
+from waiting import returns, wait_for
 
 pytestmark = pytest.mark.gl
 

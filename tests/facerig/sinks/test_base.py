@@ -5,9 +5,9 @@ import time
 
 import numpy as np
 import pytest
-from waiting import returns, wait_for
 
 from facerig.sinks.base import Frame, Sink, Topology
+from waiting import returns, wait_for
 
 
 class SlowSink(Sink):

@@ -4,13 +4,13 @@ import socket
 import threading
 
 import pytest
-from waiting import wait_for
 
 from facerig.control.source import ControllerContext
 from facerig.control.state import ControlState, SmoothingConfig
 from facerig.errors import FacerigError
 from facerig.tools.send import parse_arg, send
 from facerig_controllers.osc import OSCController
+from waiting import wait_for
 
 
 @pytest.mark.parametrize("text,value", [
