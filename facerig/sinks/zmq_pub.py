@@ -2,7 +2,11 @@
 
 SNDHWM is kept small (default 2) so a stalled subscriber holds at most a couple of frames in libzmq;
 ``send`` uses NOBLOCK, so a subscriber at its high-water mark loses frames instead of slowing the
-loop.  Topology goes out at start and every ``topology_every_s`` seconds for late subscribers.
+loop.  The socket is an XPUB in manual mode, which sees every subscription and applies it itself: a
+new subscriber to ``mesh`` is subscribed to ``topology`` too and sent the topology before a mesh can
+reach it (a mesh is useless without it), and the status counts the subscriptions per topic.  Topology also goes out at start and every ``topology_every_s`` seconds.
+What a PUB socket cannot tell: which subscriber missed which frame (libzmq drops silently at a
+subscriber's high-water mark); the frame header's ``seq`` shows gaps to the consumer.
 """
 
 from __future__ import annotations
@@ -23,7 +27,9 @@ class ZMQPubSink(Sink):
 
         self._zmq = zmq
         self._ctx = zmq.Context.instance()
-        self._sock: Any = self._ctx.socket(zmq.PUB)
+        self._sock: Any = self._ctx.socket(zmq.XPUB)
+        self._sock.setsockopt(zmq.XPUB_VERBOSER, 1)  # every (un)subscription, not only a topic's first
+        self._sock.setsockopt(zmq.XPUB_MANUAL, 1)  # ... and applied by _read_subscriptions, not by libzmq
         self._sock.setsockopt(zmq.SNDHWM, int(self.options.get("sndhwm", 2)))
         self._sock.setsockopt(zmq.LINGER, 0)
         try:
@@ -36,6 +42,7 @@ class ZMQPubSink(Sink):
         self._topology_every = float(self.options.get("topology_every_s", 2.0))
         self._topology = stream.encode_topology(self.topology.triangles, self.topology.uvs)
         self._last_topology = 0.0
+        self.subscriptions: dict[str, int] = {}
         self._send_topology()
 
     def _send_topology(self) -> None:
@@ -45,9 +52,35 @@ class ZMQPubSink(Sink):
             pass
         self._last_topology = time.monotonic()
 
+    def _read_subscriptions(self) -> None:
+        """Apply the (un)subscriptions XPUB queued.  Manual mode applies each to the subscriber that sent it
+        (the last one read), so a new mesh subscriber is given the topology topic as well and the topology
+        is sent at once: it is queued for that subscriber before any mesh can be."""
+        zmq = self._zmq
+        while True:
+            try:
+                msg = self._sock.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            if not msg or msg[0] not in (0, 1):
+                continue
+            subscribe, topic = msg[0] == 1, bytes(msg[1:])
+            self._sock.setsockopt(zmq.SUBSCRIBE if subscribe else zmq.UNSUBSCRIBE, topic)
+            name = topic.decode("utf-8", "replace")
+            self.subscriptions[name] = max(0, self.subscriptions.get(name, 0) + (1 if subscribe else -1))
+            if subscribe and (stream.TOPOLOGY.startswith(topic) or stream.MESH.startswith(topic)):
+                if not stream.TOPOLOGY.startswith(topic):
+                    self._sock.setsockopt(zmq.SUBSCRIBE, stream.TOPOLOGY)  # its local filter decides
+                self._send_topology()
+
     def _idle(self) -> None:
+        self._read_subscriptions()
         if time.monotonic() - self._last_topology >= self._topology_every:
             self._send_topology()
+
+    def stats(self) -> dict[str, Any]:
+        subs = {k: v for k, v in dict(getattr(self, "subscriptions", {})).items() if v}  # copy: the worker writes
+        return {**super().stats(), "subscriptions": subs}
 
     def _send(self, frame: Frame) -> bool:
         zmq = self._zmq

@@ -81,7 +81,7 @@ def tap(
         raise FacerigError(f"cannot connect to {endpoint}: {exc}") from None
     res = TapResult()
     topology: stream.Message | None = None
-    pending_meshes: list[stream.Message] = []
+    pending: list[stream.Message] = []  # at most one mesh, waiting for the topology
     last_seq = last_control = None
     start = last_report = time.monotonic()
     first_at = None
@@ -104,9 +104,15 @@ def tap(
                 continue
             if msg.topic == stream.TOPOLOGY:
                 topology = msg
-                for m in pending_meshes:
-                    res.saved.append(_save(m, out, topology, Image))
-                pending_meshes.clear()
+                if not pending:
+                    continue
+                msg = pending.pop()  # the mesh that waited for it is handled now, like any other
+            elif msg.topic == stream.MESH and out is not None and topology is None:
+                # A mesh cannot be saved without its topology (the server sends it as soon as it sees this
+                # subscription, and every few seconds): keep the newest and wait, up to the timeout.
+                pending[:] = [msg]
+                if time.monotonic() - start > timeout:
+                    raise FacerigError(f"no topology from {endpoint} within {timeout:g} s: meshes cannot be saved")
                 continue
             h = msg.header
             now = time.monotonic()
@@ -120,10 +126,7 @@ def tap(
             res.frames += 1
             res.elapsed_s = now - first_at
             if out is not None:
-                if msg.topic == stream.MESH and topology is None:
-                    pending_meshes.append(msg)
-                else:
-                    res.saved.append(_save(msg, out, topology, Image))
+                res.saved.append(_save(msg, out, topology, Image))
             if report is not None and now - last_report >= 1.0:
                 rate = (res.frames - count_at_report) / (now - last_report)
                 lat = f"{res.latencies_ms[-1]:.1f} ms" if res.latencies_ms else "-"
@@ -131,8 +134,6 @@ def tap(
                 last_report, count_at_report = now, res.frames
     finally:
         sock.close(0)
-    if pending_meshes:
-        log.warning("%d meshes not saved: no topology message arrived", len(pending_meshes))
     return res
 
 
