@@ -21,7 +21,8 @@ ENDPOINT_FLAGS = {
     "zmq_pull": "ZeroMQ control PULL endpoint (default tcp://127.0.0.1:5558)",
     "zmq_out": "ZeroMQ PUB endpoint for frames and meshes (default tcp://127.0.0.1:5556)",
     "web": "web control page, HOST:PORT (not built in this version: only 'none')",
-    "midi": "MIDI input NAME|virtual|none (not built in this version: only 'none')",
+    "midi": "MIDI in: all (every input port, also ones plugged in later; the default), a port NAME, or virtual "
+            "(a port called facerig that other programs send to); mapping in configs/midi.toml",
 }
 
 

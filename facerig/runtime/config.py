@@ -25,13 +25,13 @@ ENDPOINTS: dict[str, tuple[str, str | None]] = {
     "zmq_pull": (CONTROLLERS, "zmq_pull"),
     "zmq_out": (SINKS, "zmq"),
     "web": (SINKS, None),
-    "midi": (CONTROLLERS, None),
+    "midi": (CONTROLLERS, "midi"),
 }
 
 
 @dataclass(frozen=True)
 class EndpointsConfig:
-    """SPEC §4 defaults; "none" disables one.  VMC, web and MIDI arrive with later versions."""
+    """SPEC §4 defaults; "none" disables one.  VMC and web arrive with later versions."""
 
     osc: str = "127.0.0.1:9000"
     vmc: str = "none"
@@ -39,7 +39,7 @@ class EndpointsConfig:
     zmq_pull: str = "tcp://127.0.0.1:5558"
     zmq_out: str = "tcp://127.0.0.1:5556"
     web: str = "none"
-    midi: str = "none"
+    midi: str = "all"  # every input port (hot-plugged too), a port NAME, "virtual" (a port called facerig)
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,27 @@ class PluginInstance:
 @dataclass(frozen=True)
 class OSCOptions:
     bundle_timetags: bool = False  # apply bundles at their time tag instead of immediately
+
+
+@dataclass(frozen=True)
+class MidiOptions:
+    """``[midi]``: how ``--midi`` reaches the ports; what the controls do is the mapping file's business."""
+
+    api: str = "auto"  # rtmidi API: "auto" (the first that works) | "alsa" | "jack" | "coremidi" | "winmm"
+    mapping: str = ""  # mapping file; "" = the show folder's midi.toml when it has one, else configs/midi.toml
+    output: str = "none"  # feedback out (pad lights, motor faders): a port NAME, "virtual" or "none"
+    poll_s: float = 1.0  # how often the port list is checked for ports that appeared or vanished
+    virtual_name: str = "facerig"  # the name of the virtual input (--midi virtual) and virtual output
+
+    def validate(self) -> None:
+        from facerig.control.midiport import API_CHOICES
+
+        if self.api not in API_CHOICES:
+            raise ValueError(f"api: must be one of {', '.join(API_CHOICES)}")
+        if not self.poll_s > 0:
+            raise ValueError("poll_s: must be positive")
+        if not self.virtual_name:
+            raise ValueError("virtual_name: must not be empty")
 
 
 @dataclass(frozen=True)
@@ -93,6 +114,7 @@ class ServeConfig:
     smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
     mixer: MixerConfig = field(default_factory=MixerConfig)
     osc: OSCOptions = field(default_factory=OSCOptions)
+    midi: MidiOptions = field(default_factory=MidiOptions)
     sinks: SinkOptions = field(default_factory=SinkOptions)
     render: RenderOptions = field(default_factory=RenderOptions)
     blend: BlendOptions = field(default_factory=BlendOptions)

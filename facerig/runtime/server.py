@@ -10,6 +10,7 @@ One status line a second goes to the log.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import queue
@@ -116,7 +117,7 @@ class Server:
                 if group == SINKS:
                     self._start_sink(cls(value, topology, cfg.sinks.queue_size, sink_opts))
                 else:
-                    opts = {"bundle_timetags": cfg.osc.bundle_timetags} if key == "osc" else {}
+                    opts = self._controller_options(key)
                     self._start_controller(cls(value, context, opts))
             for inst in cfg.controllers:
                 self._start_controller(self.registry.get(CONTROLLERS, inst.plugin)(inst.endpoint, context, inst.options))
@@ -126,6 +127,16 @@ class Server:
         except BaseException:
             self.close()
             raise
+
+    def _controller_options(self, key: str) -> dict[str, Any]:
+        """The serve config's table for a built-in endpoint's controller."""
+        cfg = self.config
+        if key == "osc":
+            return {"bundle_timetags": cfg.osc.bundle_timetags}
+        if key == "midi":
+            # The show folder may hold its own midi.toml, which replaces the shipped mapping.
+            return {**dataclasses.asdict(cfg.midi), "show_dir": getattr(cfg, "show", "")}
+        return {}
 
     def _configure_compute(self) -> None:
         """Thread counts for llvmpipe and torch (they share the cores and fight otherwise), and the decode device."""
