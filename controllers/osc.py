@@ -5,6 +5,10 @@ one message into an action from a table of address specs and knows nothing of so
 :class:`OSCController` owns the sockets and hands each packet to :meth:`OSCController.handle_packet`,
 which tests can also call with bytes directly.
 
+Show commands (``/facerig/preset/...``, ``/clip/...``, ``/record/...``, ``/cue/...``; SPEC §5) go to the
+show folder (``context.show``, :class:`facerig.control.source.ShowTarget`) as they arrive, bundled or
+not; one it refuses is counted under its reason, and with no show folder under ``no_show``.
+
 A packet becomes at most one :class:`ControlEvent`, so a bundle applies atomically.  A bad message
 inside a bundle is dropped and counted and the bundle's other latent messages still apply: a sender that
 lists twenty axes keeps nineteen of them rather than losing all twenty to one typo.  With the option
@@ -17,6 +21,7 @@ from __future__ import annotations
 import errno
 import json
 import logging
+import math
 import socket
 import threading
 import time
@@ -26,15 +31,15 @@ from typing import Any, ClassVar
 
 from facerig import ControlEvent, Controller, ControllerContext, FacerigError
 from facerig.control.mixer import check_source_name
-from facerig.control.source import parse_host_port
+from facerig.control.source import ShowError, parse_host_port
 from facerig.wire import control as wire_control
 from facerig.wire import osc as wire
 
 log = logging.getLogger(__name__)
 
 PREFIX = "facerig"
-#: Address families of SPEC §5 that later versions build; until then they count as unknown addresses.
-NOT_BUILT_YET = frozenset({"preset", "clip", "record"})
+#: Address families of SPEC §5 handled by the show folder (region names may not be these words).
+SHOW_FAMILIES = frozenset({"preset", "clip", "record", "cue"})
 POLL_S = 0.2  # socket timeout: how soon loops notice ``stopping`` when no wake-up reaches them
 
 
@@ -60,7 +65,15 @@ class Reply:
     args: tuple[Any, ...] = ()
 
 
-Action = SetAxes | SetSmoothing | SetSource | Reply
+@dataclass(frozen=True)
+class ShowCall:
+    """A call of the show folder's ShowTarget: ``method(*args)``."""
+
+    method: str
+    args: tuple[Any, ...] = ()
+
+
+Action = SetAxes | SetSmoothing | SetSource | Reply | ShowCall
 
 
 class RouteError(ValueError):
@@ -103,7 +116,6 @@ class OSCRouter:
             "ping": lambda args: Reply(f"/{PREFIX}/pong"),
             "status": self._status_reply,
         }
-        self._told_not_built: set[str] = set()
 
     def route(self, address: str, args: tuple[Any, ...]) -> Action:
         parts = address.split("/")
@@ -113,14 +125,10 @@ class OSCRouter:
         if len(parts) == 3 and name in self._globals:
             return self._globals[name](args)
         dims = self._region_dims()
-        if len(parts) == 4 and parts[3] in REGION_ROUTES and (name in dims or name not in NOT_BUILT_YET):
+        if len(parts) == 4 and name in SHOW_FAMILIES and name not in dims:
+            return _show_route(name, parts[3], args, address)
+        if len(parts) == 4 and parts[3] in REGION_ROUTES:
             return self._region(name, REGION_ROUTES[parts[3]], args, dims)
-        if name in NOT_BUILT_YET:
-            if name not in self._told_not_built:
-                self._told_not_built.add(name)
-                log.info("osc: /%s/%s/... is not supported yet in this version; such messages are counted "
-                         "as unknown addresses", PREFIX, name)
-            raise RouteError("unknown_address", f"{address} (not supported yet)")
         raise RouteError("unknown_address", address)
 
     @staticmethod
@@ -159,6 +167,89 @@ class OSCRouter:
             log.exception("osc: building /facerig/status failed")
             text = json.dumps({"error": f"{type(e).__name__}: {e}"})
         return Reply(f"/{PREFIX}/status", (text,))
+
+
+# -- show commands (SPEC §5) -----------------------------------------------------------------------------
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _arity(address: str, args: tuple[Any, ...], low: int, high: int) -> None:
+    if not low <= len(args) <= high:
+        want = str(low) if low == high else f"{low} to {high}"
+        raise RouteError("wrong_arg_count", f"{address} takes {want} arguments, got {len(args)}")
+
+
+def _string(address: str, value: Any, what: str) -> str:
+    if not isinstance(value, str):
+        raise RouteError("wrong_type", f"{address}: {what} must be a string, got {value!r}")
+    return value
+
+
+def _cue_number(address: str, value: Any) -> str:
+    """A cue number as text: QLab and desks send it as a string, ``facerig send 1.5`` as a float32."""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, int) and not isinstance(value, bool):
+        return str(value)
+    if isinstance(value, float) and math.isfinite(value):
+        return f"{value:.7g}"  # a float32 carries about 7 digits: 1.1 arrives as 1.10000002
+    raise RouteError("wrong_type", f"{address}: a cue number must be a string or a number, got {value!r}")
+
+
+def _show_route(family: str, word: str, args: tuple[Any, ...], address: str) -> ShowCall:
+    """``/facerig/<family>/<word> args`` -> the ShowTarget call; argument errors are RouteErrors."""
+    if family == "preset":
+        if word == "save":
+            _arity(address, args, 1, 1)
+            return ShowCall("preset_save", (_string(address, args[0], "the preset name"),))
+        _arity(address, args, 0, 1)
+        seconds = None
+        if args:
+            if not _is_number(args[0]):
+                raise RouteError("wrong_type", f"{address}: the transition time must be a number, got {args[0]!r}")
+            if not math.isfinite(args[0]) or args[0] < 0:
+                raise RouteError("bad_value", f"{address}: the transition time must be >= 0, got {args[0]!r}")
+            seconds = float(args[0])
+        return ShowCall("preset_recall", (word, seconds))
+    if family == "clip":
+        if word == "play":
+            _arity(address, args, 1, 2)
+            name = _string(address, args[0], "the clip name")
+            loop = None
+            if len(args) == 2:
+                if not (isinstance(args[1], bool) or isinstance(args[1], int) and args[1] in (0, 1)):
+                    raise RouteError("wrong_type", f"{address}: loop must be 0 or 1 (i) or T/F, got {args[1]!r}")
+                loop = bool(args[1])
+            return ShowCall("clip_play", (name, loop))
+        if word == "stop":
+            _arity(address, args, 0, 0)
+            return ShowCall("clip_stop")
+        if word == "speed":
+            _arity(address, args, 1, 1)
+            if not _is_number(args[0]):
+                raise RouteError("wrong_type", f"{address}: the speed must be a number, got {args[0]!r}")
+            if not math.isfinite(args[0]):
+                raise RouteError("not_finite", f"{address}: {args[0]!r}")
+            return ShowCall("clip_speed", (float(args[0]),))
+    if family == "record":
+        if word == "start":
+            _arity(address, args, 0, 1)
+            return ShowCall("record_start", (_string(address, args[0], "the take name"),) if args else ())
+        if word == "stop":
+            _arity(address, args, 0, 0)
+            return ShowCall("record_stop")
+    if family == "cue":
+        if word in ("go", "stop", "resume"):
+            _arity(address, args, 0, 1)
+            return ShowCall(f"cue_{word}", (_cue_number(address, args[0]),) if args else ())
+        if word == "load":
+            _arity(address, args, 1, 1)
+            return ShowCall("cue_load", (_cue_number(address, args[0]),))
+        if word in ("all_off", "reset"):
+            _arity(address, args, 0, 0)
+            return ShowCall(word)
+    raise RouteError("unknown_address", address)
 
 
 def _json_default(value: Any) -> Any:
@@ -229,6 +320,8 @@ class OSCController(Controller):
                 self.context.target.set_smoothing(action.time_constant)
             elif isinstance(action, SetSource):
                 self.context.target.set_priority(action.source)
+            elif isinstance(action, ShowCall):
+                self._show_call(action)
             else:
                 self._reply(reply, action)
         if not groups:
@@ -239,6 +332,18 @@ class OSCController(Controller):
                 self.count_bad("timetag_too_far", f"bundle time tag is {at - received:.0f} s ahead")
                 continue
             self.emit(ControlEvent(self.source, tuple(axes), received=received), at)
+
+    def _show_call(self, call: ShowCall) -> None:
+        show = self.context.show
+        if show is None:
+            self.count_bad("no_show", f"{call.method}: facerig serve runs without a show folder")
+            return
+        try:
+            getattr(show, call.method)(*call.args)
+        except ShowError as e:
+            self.count_bad(e.reason, e.detail)
+        else:
+            self.count("show_commands")
 
     def _reply(self, reply: Callable[[bytes], None], action: Reply) -> None:
         try:

@@ -23,7 +23,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("facerig.config", "facerig.wire", "facerig.geom"),
     ("facerig.head", "facerig.region_model", "facerig.control", "facerig.sinks"),
     ("facerig.registry",),
-    ("facerig.compose", "facerig.render"),
+    ("facerig.compose", "facerig.render", "facerig.show"),
     ("facerig.capture", "facerig.runtime"),
     ("facerig.models",),
     ("facerig.tools", "facerig.demo"),

@@ -37,6 +37,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--frames", type=positive_int, help="render N frames, then shut down (exit 0)")
     s.add_argument("--fps", type=positive_float, help="frame rate (default 30)")
     s.add_argument("--size", type=size, help="output WIDTHxHEIGHT (default 512x512)")
+    s.add_argument("--show", metavar="DIR",
+                   help="show folder: show.toml (presets, clips, cues) and takes/ (default ./facerig-show; created "
+                        "only when something is saved or recorded); 'none' for no show")
     for key, text in ENDPOINT_FLAGS.items():
         s.add_argument("--" + key.replace("_", "-"), dest=key, metavar="ENDPOINT", help=text + "; 'none' disables")
     return s
@@ -65,6 +68,8 @@ def serve_config(args: argparse.Namespace):
         changes["width"], changes["height"] = args.size
     if args.head is not None:
         changes["head"] = str(args.head)
+    if args.show is not None:
+        changes["show"] = args.show
     return dataclasses.replace(cfg, **changes)
 
 

@@ -355,6 +355,7 @@ def run_pipeline(head_dir: Path, kind: str, frames: int, warmup: int, device: st
                              torch_threads=options.get("torch_threads", 1), device=device,
                              cache_dir=options.get("cache_dir", "")),
         pipeline_depth=2 if full else 1,
+        show="none",  # a show folder in the working directory must not change what is measured
     )
     head = load_head(head_dir)
     server = Server(cfg, head, Registry())

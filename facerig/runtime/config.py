@@ -106,6 +106,7 @@ class ServeConfig:
     """``facerig serve`` settings (configs/serve.toml documents every key)."""
 
     head: str = ""  # head folder; empty = the built-in demo head
+    show: str = "facerig-show"  # show folder (presets, clips, cues, takes) from the working directory; "none"
     fps: float = 30.0
     width: int = 512
     height: int = 512
@@ -133,6 +134,8 @@ class ServeConfig:
             raise ValueError("status_interval_s: must be positive")
         if self.pipeline_depth not in (1, 2):
             raise ValueError("pipeline_depth: must be 1 or 2")
+        if not self.show:
+            raise ValueError('show: a folder, or "none"')
 
 
 def load_serve_config(path: str | Path) -> ServeConfig:

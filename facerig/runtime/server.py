@@ -37,6 +37,7 @@ from facerig.control.state import ControlState
 from facerig.head import Head
 from facerig.registry import CONTROLLERS, SINKS, Registry, load_region_models
 from facerig.runtime.config import ENDPOINTS, ServeConfig
+from facerig.show.show import Show
 from facerig.sinks.base import Frame, Sink, Topology
 
 log = logging.getLogger(__name__)
@@ -76,6 +77,9 @@ class Server:
         self.controllers: list[Controller] = []
         self.sinks: list[Sink] = []
         self.renderer = None
+        # The show folder (presets, clips, cues, takes); a show.toml with errors stops the start here.
+        self.show: Show | None = None if config.show == "none" else Show(
+            config.show, self.control, meta={"head": head.spec.name, "fps": config.fps})
         self.stats = _Stats()
         self.seq = 0
         self.stop_event = threading.Event()
@@ -108,7 +112,10 @@ class Server:
             self._start_grids(wait_for_grids)
             topology = Topology(self.head.triangles, self.head.uvs)
             sink_opts = {"sndhwm": cfg.sinks.sndhwm, "topology_every_s": cfg.sinks.topology_every_s}
-            context = ControllerContext(self.control, self.status)
+            target = self.control if self.show is None else self.show.tap(self.control)
+            context = ControllerContext(target, self.status, show=self.show)
+            if self.show is not None:
+                self.show.start()
             for key, (group, plugin) in ENDPOINTS.items():
                 value = getattr(cfg.endpoints, key)
                 if value == "none" or plugin is None:
@@ -196,6 +203,8 @@ class Server:
         self.stop_event.set()
         for c in self.controllers:
             c.stop()
+        if self.show is not None:
+            self.show.close()  # after the controllers: no command arrives while the take is closed
         for s in self.sinks:
             s.stop()
         self.controllers.clear()
@@ -233,6 +242,8 @@ class Server:
         self.seq += 1
         for sink in self.sinks:
             sink.put(frame)
+        if self.show is not None:
+            self.show.frame_rendered(frame)  # a take's row, queued for its writer
         t3 = time.perf_counter()
         s = self.stats
         for k, v in prepared.stages.items():
@@ -249,7 +260,17 @@ class Server:
 
     def render_once(self) -> Frame:
         """One frame, start to finish: control snapshot -> prepare -> render -> sinks."""
-        return self._finish(self.preparer.prepare(self.control.snapshot()))
+        return self._finish(self.preparer.prepare(self._snapshot()))
+
+    def _snapshot(self):
+        """The control snapshot a frame renders from, after the show's clips and fades moved on to now."""
+        if self.show is None:
+            return self.control.snapshot()
+        now = time.time()
+        self.show.advance(now)
+        snap = self.control.snapshot(now)
+        self.show.observe(snap)
+        return snap
 
     def run(self, frames: int | None = None) -> int:
         """Render at ``config.fps`` until ``stop_event`` is set or ``frames`` frames were rendered."""
@@ -308,7 +329,7 @@ class Server:
                         return
                     slot_free.clear()
                     t0 = time.perf_counter()
-                    prepared = self.preparer.prepare(self.control.snapshot())
+                    prepared = self.preparer.prepare(self._snapshot())
                     timing["prepare"] += 0.2 * (time.perf_counter() - t0 - timing["prepare"])
                     handoff.put(prepared)  # never blocks: the slot was free
             except BaseException as exc:  # surfaced in the GL thread below
@@ -384,6 +405,7 @@ class Server:
             "sinks": {x.name: x.stats() for x in self.sinks},
             "sources": {c.name: c.stats() for c in self.controllers},
             "mixer": self.control.mixer_status(),
+            "show": self.show.status() if self.show is not None else None,
         }
         with self._status_lock:
             self._status = status
@@ -400,7 +422,7 @@ class Server:
         bad = " ".join(f"{k}={v.get('bad', 0)}" for k, v in st.get("sources", {}).items()) or "-"
         return (f"fps {st.get('fps', 0):5.1f} | frame {st.get('frame_ms_p50', 0):5.1f} ms "
                 f"(p99 {st.get('frame_ms_p99', 0):5.1f}) | latency {'-' if lat is None else f'{lat:.1f} ms'} "
-                f"| dropped {drops} | bad {bad}{_holders(st.get('mixer'))}")
+                f"| dropped {drops} | bad {bad}{_holders(st.get('mixer'))}{_show_line(st.get('show'))}")
 
 
 def _holders(mixer: dict[str, Any] | None) -> str:
@@ -408,3 +430,15 @@ def _holders(mixer: dict[str, Any] | None) -> str:
     if not mixer or mixer.get("mode") != "priority":
         return ""
     return " | held " + " ".join(f"{r}={h or '-'}" for r, h in mixer.get("holders", {}).items())
+
+
+def _show_line(show: dict[str, Any] | None) -> str:
+    """`` | show clip=blink rec=take-2`` while the show plays a clip, records or has a reload error."""
+    if not show:
+        return ""
+    parts = [f"clip={show['clip']}"] if show.get("clip") else []
+    if show.get("recording"):
+        parts.append(f"rec={show['recording']['take']}")
+    if show.get("reload_error"):
+        parts.append("show.toml-error")
+    return " | show " + " ".join(parts) if parts else ""

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from facerig.control.source import ControllerContext
+from facerig.control.source import ControllerContext, ShowError
 from facerig.control.state import ControlState, SmoothingConfig
 from facerig.errors import FacerigError
 from facerig.wire import osc
@@ -73,9 +73,23 @@ BAD_MESSAGES = [
     (msg("/facerig/eyes", 1.0), "unknown_address"),
     (msg("/other/eyes/x", 1.0), "unknown_address"),
     (msg("/facerig"), "unknown_address"),
-    (msg("/facerig/preset/smile"), "unknown_address"),
-    (msg("/facerig/clip/play", "walk"), "unknown_address"),
-    (msg("/facerig/record/start"), "unknown_address"),
+    (msg("/facerig/preset/smile"), "no_show"),  # show commands without a show folder
+    (msg("/facerig/clip/play", "walk"), "no_show"),
+    (msg("/facerig/record/start"), "no_show"),
+    (msg("/facerig/cue/go", "1"), "no_show"),
+    (msg("/facerig/preset/smile", "slow"), "wrong_type"),  # argument errors come first
+    (msg("/facerig/preset/smile", -1.0), "bad_value"),
+    (msg("/facerig/preset/save"), "wrong_arg_count"),
+    (msg("/facerig/preset/save", 3), "wrong_type"),
+    (msg("/facerig/preset/a/b"), "unknown_address"),
+    (msg("/facerig/clip/play"), "wrong_arg_count"),
+    (msg("/facerig/clip/play", "walk", 2), "wrong_type"),
+    (msg("/facerig/clip/speed", math.nan), "not_finite"),
+    (msg("/facerig/clip/rewind"), "unknown_address"),
+    (msg("/facerig/record/start", "a", "b"), "wrong_arg_count"),
+    (msg("/facerig/cue/go", "1", "2"), "wrong_arg_count"),
+    (msg("/facerig/cue/load"), "wrong_arg_count"),
+    (msg("/facerig/cue/fire", "1"), "unknown_address"),
     (msg("/facerig/source"), "wrong_arg_count"),
     (msg("/facerig/source", "a b"), "bad_value"),
     (msg("/facerig/source", 3), "bad_value"),
@@ -99,14 +113,82 @@ def test_bad_input_is_dropped_and_counted(data, reason):
     assert state.snapshot().applied == 0
 
 
-def test_not_built_yet_addresses_are_logged_once(caplog):
-    ctrl, _ = make()
-    with caplog.at_level(logging.INFO, logger="facerig_controllers.osc"):
+class FakeShow:
+    """Records ShowTarget calls; names in ``refuse`` raise ShowError as the real show does."""
+
+    def __init__(self, refuse=()):
+        self.calls = []
+        self.refuse = set(refuse)
+
+    def __getattr__(self, method):
+        def call(*args):
+            if args and args[0] in self.refuse:
+                raise ShowError("unknown_preset", f"no preset {args[0]!r}")
+            self.calls.append((method, args))
+            return "take-name" if method == "record_start" else None
+        return call
+
+
+SHOW_ROUTES = [
+    (msg("/facerig/preset/smile"), ("preset_recall", ("smile", None))),
+    (msg("/facerig/preset/smile", 2), ("preset_recall", ("smile", 2.0))),  # an int where a float goes
+    (msg("/facerig/preset/smile", 0.5), ("preset_recall", ("smile", 0.5))),
+    (msg("/facerig/preset/save", "grin"), ("preset_save", ("grin",))),
+    (msg("/facerig/clip/play", "blink"), ("clip_play", ("blink", None))),  # the clip's own loop setting
+    (msg("/facerig/clip/play", "blink", 1), ("clip_play", ("blink", True))),
+    (msg("/facerig/clip/play", "blink", 0), ("clip_play", ("blink", False))),
+    (b"/facerig/clip/play\x00\x00,sT\x00blink\x00\x00\x00", ("clip_play", ("blink", True))),  # OSC true
+    (msg("/facerig/clip/stop"), ("clip_stop", ())),
+    (msg("/facerig/clip/speed", -0.5), ("clip_speed", (-0.5,))),
+    (msg("/facerig/record/start"), ("record_start", ())),
+    (msg("/facerig/record/start", "scene1"), ("record_start", ("scene1",))),
+    (msg("/facerig/record/stop"), ("record_stop", ())),
+    (msg("/facerig/cue/go"), ("cue_go", ())),
+    (msg("/facerig/cue/go", "1.50"), ("cue_go", ("1.50",))),  # as QLab's network cues send it
+    (msg("/facerig/cue/go", 1.1), ("cue_go", ("1.1",))),  # a float32 1.1 is 1.10000002 on the wire
+    (msg("/facerig/cue/go", 12), ("cue_go", ("12",))),
+    (msg("/facerig/cue/stop"), ("cue_stop", ())),
+    (msg("/facerig/cue/stop", "3"), ("cue_stop", ("3",))),
+    (msg("/facerig/cue/resume"), ("cue_resume", ())),
+    (msg("/facerig/cue/load", "4"), ("cue_load", ("4",))),
+    (msg("/facerig/cue/all_off"), ("all_off", ())),
+    (msg("/facerig/cue/reset"), ("reset", ())),
+]
+
+
+@pytest.mark.parametrize("data,call", SHOW_ROUTES, ids=[c[0] + str(i) for i, (_, c) in enumerate(SHOW_ROUTES)])
+def test_show_addresses_call_the_show(data, call):
+    show = FakeShow()
+    state = make_state()
+    ctrl = OSCController("127.0.0.1:0", ControllerContext(state, lambda: {}, show=show), {})
+    assert feed(ctrl, data) == []
+    assert show.calls == [call]
+    s = ctrl.stats()
+    assert s["show_commands"] == 1 and s["bad"] == 0
+    assert state.snapshot().applied == 0  # a show command is not a latent message
+
+
+def test_what_the_show_refuses_is_counted_under_its_reason(caplog):
+    show = FakeShow(refuse={"nope"})
+    ctrl = OSCController("127.0.0.1:0", ControllerContext(make_state(), lambda: {}, show=show), {})
+    with caplog.at_level(logging.WARNING, logger="facerig.control.source"):
         for _ in range(3):
-            feed(ctrl, msg("/facerig/preset/save", "a"))
-    lines = [r for r in caplog.records if r.name == "facerig_controllers.osc" and "not supported yet" in r.getMessage()]
-    assert len(lines) == 1 and "preset" in lines[0].getMessage()
-    assert ctrl.stats()["bad_by_reason"] == {"unknown_address": 3}
+            feed(ctrl, msg("/facerig/preset/nope"))
+    feed(ctrl, msg("/facerig/preset/ok", 1.0))
+    assert ctrl.stats()["bad_by_reason"] == {"unknown_preset": 3}
+    assert show.calls == [("preset_recall", ("ok", 1.0))]
+    assert sum("unknown_preset" in r.getMessage() for r in caplog.records) == 1  # logged once, then counted
+
+
+def test_a_bundle_mixes_latents_and_show_commands():
+    show = FakeShow()
+    state = make_state()
+    ctrl = OSCController("127.0.0.1:0", ControllerContext(state, lambda: {}, show=show), {})
+    bundle = osc.encode_bundle([osc.encode_message("/facerig/eyes/xy", [1.0, 2.0]),
+                                osc.encode_message("/facerig/cue/go", ["7"])])
+    feed(ctrl, bundle)
+    assert show.calls == [("cue_go", ("7",))]
+    assert state.snapshot().targets["eyes"] == (1.0, 2.0)
 
 
 def test_smoothing_sets_the_time_constant():
