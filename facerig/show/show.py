@@ -499,9 +499,9 @@ class Show:
                              "cue": self._number(v.cue)} for v in clips],
                 "transitions": [{"preset": v.preset, "regions": list(v.regions), "progress": round(v.progress, 3),
                                  "paused": v.paused, "cue": self._number(v.cue)} for v in fades],
-                "cue": {"standby": self._number(self._standby),
-                        "last": self._last_cue.number if self._last_cue is not None else None,
-                        "running": [self._number(k) for k in running]},
+                "cue": self._last_cue.number if self._last_cue is not None else None,  # the last one GO'd
+                "standby": self._number(self._standby),  # the cue pointer: what GO with no number runs
+                "cues_running": [self._number(k) for k in running],
                 "recording": self._take.stats() if self._take is not None else None,
                 "last_take": self._writers[-1].stats() if self._writers and self._take is None else None,
                 "reload_error": self._reload_error,

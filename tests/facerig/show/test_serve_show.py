@@ -113,7 +113,7 @@ def test_cues_presets_and_a_take_that_survives_sigkill(tmp_path):
         send("/facerig/cue/go", ["1"], to=to)
         assert stream.wait_latents(lambda lat: close_to(lat["mouth"], CLIP_MOUTH)) is not None
         st = status(osc)["show"]
-        assert st["clip"] == "talk" and st["cue"]["last"] == "1" and st["cue"]["standby"] == "1.5"
+        assert st["clip"] == "talk" and st["cue"] == "1" and st["standby"] == "1.5"
 
         # A preset saved over OSC goes into show.toml (comments kept) and recalls.
         send("/facerig/eyes/xy", ["1.5", "-1"], to=to)

@@ -315,10 +315,10 @@ def test_clips_chase_timecode_when_the_show_says_so(tmp_path):
 # -- cues ---------------------------------------------------------------------------------------------------
 def test_cues_as_an_operator_fires_them(rig):
     st = rig.show.status
-    assert st()["cue"]["standby"] == "1"
+    assert st()["standby"] == "1"
     rig.show.cue_go()  # GO: the standby cue, 1 (smile over 1 s)
     rig.frames(3)
-    assert st()["cue"] == {"standby": "2", "last": "1", "running": ["1"]}
+    assert (st()["standby"], st()["cue"], st()["cues_running"]) == ("2", "1", ["1"])
     rig.show.cue_stop("1")  # STOP 1: the fade holds where it is
     held = rig.targets()
     rig.frames(5)
@@ -328,7 +328,7 @@ def test_cues_as_an_operator_fires_them(rig):
     assert rig.targets()["mouth"] == (2.0, 0.5)
     rig.show.cue_go("2.0")  # cue numbers are decimals: 2.0 is cue "2"
     rig.frames(1)
-    assert st()["clip"] == "blink" and st()["cue"]["standby"] == "3"
+    assert st()["clip"] == "blink" and st()["standby"] == "3"
     rig.show.cue_stop()  # STOP with no number: everything holds
     pos = st()["playing"][0]["pos"]
     rig.frames(3)
@@ -337,12 +337,12 @@ def test_cues_as_an_operator_fires_them(rig):
     rig.frames(1)
     assert st()["playing"][0]["pos"] > pos
     rig.show.cue_go()  # 3: clip_stop
-    assert st()["clip"] is None and st()["cue"]["standby"] == "10"
+    assert st()["clip"] is None and st()["standby"] == "10"
     rig.show.cue_load("1")  # LOAD: stands by, nothing moves
-    assert st()["cue"]["standby"] == "1" and not st()["transitions"]
+    assert st()["standby"] == "1" and not st()["transitions"]
     rig.show.cue_go("10")  # a cue with two actions
     rig.frames(1)
-    assert st()["clip"] == "ramp" and st()["cue"]["standby"] is None
+    assert st()["clip"] == "ramp" and st()["standby"] is None
     assert reason(rig.show.cue_go) == "end_of_cues"
     assert reason(rig.show.cue_go, "7") == "unknown_cue"
     assert reason(rig.show.cue_go, "x1") == "bad_cue"
@@ -350,7 +350,7 @@ def test_cues_as_an_operator_fires_them(rig):
     rig.frames(1)
     assert st()["clip"] is None and rig.targets() == {"eyes": (0.0, 0.0), "mouth": (0.0, 0.0)}
     rig.show.reset()  # RESET: back to the top of the list
-    assert st()["cue"]["standby"] == "1" and st()["cue"]["last"] is None
+    assert st()["standby"] == "1" and st()["cue"] is None
 
 
 def test_the_standby_cue_survives_a_restart(tmp_path):
@@ -362,7 +362,7 @@ def test_the_standby_cue_survives_a_restart(tmp_path):
     rig.close()
     again = Rig(folder)
     try:
-        assert again.show.status()["cue"]["standby"] == "3"
+        assert again.show.status()["standby"] == "3"
     finally:
         again.close()
 
