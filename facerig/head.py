@@ -21,7 +21,7 @@ HEAD_FILE = "head.toml"
 HEAD_FORMAT_VERSION = 1
 _REGION_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 # Region names that would collide with the fixed OSC addresses of SPEC §5.
-_RESERVED = {"preset", "clip", "record", "smoothing", "source", "ping", "pong", "status"}
+_RESERVED = {"preset", "clip", "record", "cue", "smoothing", "source", "ping", "pong", "status"}
 
 
 @dataclass(frozen=True)
