@@ -28,6 +28,9 @@ class ControlEvent:
 
     ``axes`` holds ``(region, axis, value)`` triples.  ``seq`` and ``t`` are the sender's own
     sequence number and Unix time when the message carried them; ``received`` is when facerig got it.
+    ``playback`` marks values facerig makes itself (a clip or a preset fade, once per frame): they move
+    the face but are not control messages, so frames keep naming the newest message in ``control_seq``
+    and ``control_t`` (what latency is measured against).
     """
 
     source: str
@@ -35,6 +38,7 @@ class ControlEvent:
     seq: int | None = None
     t: float | None = None
     received: float = field(default_factory=time.time)
+    playback: bool = False
 
 
 @dataclass(frozen=True)
@@ -175,6 +179,8 @@ class ControlState:
             b = self._bounds[region]
             clamped = min(max(mixer.scale(event.source, float(value)), b[axis, 0]), b[axis, 1])
             mixer.write(event.source, region, axis, clamped, self._targets, now)
+        if event.playback:
+            return
         self._applied += 1
         self._control_seq = event.seq if event.seq is not None else self._applied
         self._control_t = event.t if event.t is not None else event.received

@@ -195,7 +195,7 @@ class Show:
             self._voices = [v for v in self._voices if not v.done]
         if out:
             axes = tuple((r, a, float(x)) for r, vals in out.items() for a, x in enumerate(vals))
-            self._target.apply(ControlEvent(SOURCE, axes, received=now))
+            self._target.apply(ControlEvent(SOURCE, axes, received=now, playback=True))
 
     def observe(self, snapshot: ControlSnapshot) -> None:
         """The snapshot a frame is rendered from: where the face is (transitions start there, saves store it)."""

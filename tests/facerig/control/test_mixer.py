@@ -120,3 +120,12 @@ def test_source_names_are_identifiers():
     for bad in ("", "a b", "../x", 3, "x" * 65):
         with pytest.raises(ValueError):
             check_source_name(bad)
+
+
+def test_playback_moves_the_face_but_frames_keep_naming_the_newest_message():
+    cs, _ = state()
+    cs.apply(ControlEvent("zmq_pull", (("eyes", 0, 1.0),), seq=17, t=5.0))
+    cs.apply(ControlEvent("show", (("mouth", 1, 2.0),), playback=True))  # a clip's frame
+    snap = cs.snapshot()
+    assert snap.latents["mouth"] == (0.0, 2.0)
+    assert (snap.control_seq, snap.control_t, snap.applied) == (17, 5.0, 1)
