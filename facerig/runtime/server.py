@@ -33,7 +33,7 @@ from facerig.compose.pipeline import (
     grid_for,
 )
 from facerig.control.source import Controller, ControllerContext
-from facerig.control.state import ControlState
+from facerig.control.state import ControlSnapshot, ControlState
 from facerig.head import Head
 from facerig.registry import CONTROLLERS, SINKS, Registry, load_region_models
 from facerig.runtime.config import ENDPOINTS, ServeConfig
@@ -111,7 +111,8 @@ class Server:
             self._finish(self.preparer.prepare(self.control.snapshot()), publish=False)
             self._start_grids(wait_for_grids)
             topology = Topology(self.head.triangles, self.head.uvs)
-            sink_opts = {"sndhwm": cfg.sinks.sndhwm, "topology_every_s": cfg.sinks.topology_every_s}
+            # Every [sinks] key (each sink reads its own) and the frame rate, which an encoder needs.
+            sink_opts = {**dataclasses.asdict(cfg.sinks), "fps": cfg.fps}
             target = self.control if self.show is None else self.show.tap(self.control)
             context = ControllerContext(target, self.status, show=self.show)
             if self.show is not None:
@@ -260,7 +261,12 @@ class Server:
 
     def render_once(self) -> Frame:
         """One frame, start to finish: control snapshot -> prepare -> render -> sinks."""
-        return self._finish(self.preparer.prepare(self._snapshot()))
+        return self.render_snapshot(self._snapshot())
+
+    def render_snapshot(self, snapshot: ControlSnapshot, publish: bool = True) -> Frame:
+        """One frame from a given control snapshot: what a runtime without a clock (``facerig render``)
+        calls, with ``publish=False`` so that no sink, show or status sees it."""
+        return self._finish(self.preparer.prepare(snapshot), publish=publish)
 
     def _snapshot(self):
         """The control snapshot a frame renders from, after the show's clips and fades moved on to now."""
