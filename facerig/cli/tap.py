@@ -11,13 +11,15 @@ from facerig.cli.argtypes import positive_float, positive_int
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     t = subparsers.add_parser(
-        "tap", help="subscribe to the frame or mesh stream; save PNG/OBJ; print rate and latency",
+        "tap", help="subscribe to the frame, jpeg or mesh stream; save PNG/JPEG/OBJ; print rate and latency",
         description="Subscribe to facerig's ZeroMQ stream, print frame rate and control-to-frame latency each "
-                    "second and a summary at the end; with --out, save each frame as PNG (or each mesh as OBJ).")
+                    "second and a summary at the end (missed: gaps in the frames' seq, the frames this "
+                    "subscriber did not get); with --out, save each frame as PNG (--topic jpeg: as the JPEG "
+                    "the server sent, which it encodes only while someone subscribes) or each mesh as OBJ.")
     t.add_argument("endpoint", nargs="?", default="tcp://127.0.0.1:5556", help="default tcp://127.0.0.1:5556")
-    t.add_argument("--topic", choices=("frame", "mesh"), default="frame")
+    t.add_argument("--topic", choices=("frame", "jpeg", "mesh"), default="frame")
     t.add_argument("--frames", type=positive_int, help="stop after N messages (default: until Ctrl-C)")
-    t.add_argument("--out", type=Path, help="folder to save frame_SEQ.png / mesh_SEQ.obj into")
+    t.add_argument("--out", type=Path, help="folder to save frame_SEQ.png|.jpg / mesh_SEQ.obj into")
     t.add_argument("--timeout", type=positive_float, default=10.0, help="give up when nothing arrives (s)")
     return t
 

@@ -4,15 +4,21 @@ SNDHWM is kept small (default 2) so a stalled subscriber holds at most a couple 
 ``send`` uses NOBLOCK, so a subscriber at its high-water mark loses frames instead of slowing the
 loop.  The socket is an XPUB in manual mode, which sees every subscription and applies it itself: a
 new subscriber to ``mesh`` is subscribed to ``topology`` too and sent the topology before a mesh can
-reach it (a mesh is useless without it), and the status counts the subscriptions per topic.  Topology also goes out at start and every ``topology_every_s`` seconds.
+reach it (a mesh is useless without it), and the status counts the subscriptions per topic.  Topology
+also goes out at start and every ``topology_every_s`` seconds.  The ``jpeg`` topic (the frames as JPEG
+at ``jpeg_quality``) is encoded only while a subscription matches it, so nobody pays for it unasked;
+the status counts the frames encoded and the frames skipped for want of a subscriber, and the cost.
 What a PUB socket cannot tell: which subscriber missed which frame (libzmq drops silently at a
 subscriber's high-water mark); the frame header's ``seq`` shows gaps to the consumer.
 """
 
 from __future__ import annotations
 
+import collections
 import time
 from typing import Any
+
+import numpy as np
 
 from facerig import FacerigError, Frame, Sink
 from facerig.wire import stream
@@ -43,6 +49,10 @@ class ZMQPubSink(Sink):
         self._topology = stream.encode_topology(self.topology.triangles, self.topology.uvs)
         self._last_topology = 0.0
         self.subscriptions: dict[str, int] = {}
+        self._jpeg_quality = int(self.options.get("jpeg_quality", 85))
+        self.jpeg_encoded = 0  # frames JPEG-encoded and sent on the jpeg topic
+        self.jpeg_skipped = 0  # frames not encoded because no subscription matched the jpeg topic
+        self.jpeg_ms: collections.deque[float] = collections.deque(maxlen=1000)  # encode time per frame
         self._send_topology()
 
     def _send_topology(self) -> None:
@@ -78,16 +88,32 @@ class ZMQPubSink(Sink):
         if time.monotonic() - self._last_topology >= self._topology_every:
             self._send_topology()
 
+    def jpeg_wanted(self) -> bool:
+        """Whether a subscription matches the jpeg topic (ZeroMQ matches prefixes: "" and "jp" do too)."""
+        subs = dict(self.subscriptions)  # a copy: stats() and tests call this from other threads
+        return any(n > 0 and stream.JPEG.decode().startswith(topic) for topic, n in subs.items())
+
     def stats(self) -> dict[str, Any]:
         subs = {k: v for k, v in dict(getattr(self, "subscriptions", {})).items() if v}  # copy: the worker writes
-        return {**super().stats(), "subscriptions": subs}
+        ms = list(getattr(self, "jpeg_ms", ()))
+        jpeg = {"encoded": getattr(self, "jpeg_encoded", 0), "skipped": getattr(self, "jpeg_skipped", 0),
+                "encode_ms_p50": round(float(np.median(ms)), 2) if ms else None}
+        return {**super().stats(), "subscriptions": subs, "jpeg": jpeg}
 
     def _send(self, frame: Frame) -> bool:
         zmq = self._zmq
         self._idle()
         args = (frame.seq, frame.t, frame.latents, frame.control_seq, frame.control_t)
         ok = True
-        for parts in (stream.encode_frame(frame.pixels, *args), stream.encode_mesh(frame.vertices, *args)):
+        messages = [stream.encode_frame(frame.pixels, *args), stream.encode_mesh(frame.vertices, *args)]
+        if self.jpeg_wanted():
+            t0 = time.perf_counter()
+            messages.append(stream.encode_jpeg(frame.pixels, *args, quality=self._jpeg_quality))
+            self.jpeg_ms.append((time.perf_counter() - t0) * 1e3)
+            self.jpeg_encoded += 1
+        else:
+            self.jpeg_skipped += 1
+        for parts in messages:
             try:
                 self._sock.send_multipart(parts, flags=zmq.NOBLOCK, copy=False)
             except zmq.Again:

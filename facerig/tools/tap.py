@@ -1,5 +1,7 @@
-"""``facerig tap``: subscribe to the frame or mesh stream, save PNG or OBJ, print rate and latency.
+"""``facerig tap``: subscribe to the frame, jpeg or mesh stream, save PNG, JPEG or OBJ, print rate and latency.
 
+``missed`` counts the gaps in the header's ``seq``: the frames this subscriber did not get (a PUB
+socket drops silently at a slow subscriber's high-water mark; only the subscriber can see it).
 Latency is the control-to-frame time: for each frame whose ``control_seq`` differs from the previous
 frame's, the receive time minus ``control_t`` (the control message's own ``t``, else when facerig
 received it).  Both ends use this machine's clock, so it is meaningful on one host.
@@ -20,6 +22,8 @@ from facerig.wire import stream
 
 log = logging.getLogger(__name__)
 
+TOPICS = ("frame", "jpeg", "mesh")
+
 
 @dataclass
 class TapResult:
@@ -29,6 +33,7 @@ class TapResult:
     elapsed_s: float = 0.0
     latencies_ms: list[float] = field(default_factory=list)
     saved: list[Path] = field(default_factory=list)
+    payload_bytes: int = 0  # jpeg: the encoded images' sizes, summed
 
     @property
     def fps(self) -> float:
@@ -38,7 +43,8 @@ class TapResult:
         lat = (f"latency p50 {np.percentile(self.latencies_ms, 50):.1f} ms, "
                f"p99 {np.percentile(self.latencies_ms, 99):.1f} ms ({len(self.latencies_ms)} control changes)"
                if self.latencies_ms else "latency - (no control change seen)")
-        return f"{self.frames} frames, {self.fps:.1f} fps, {lat}, missed {self.missed}, bad {self.bad}"
+        size = f", {self.payload_bytes / self.frames / 1024:.1f} KB per frame" if self.payload_bytes else ""
+        return f"{self.frames} frames, {self.fps:.1f} fps{size}, {lat}, missed {self.missed}, bad {self.bad}"
 
 
 def write_obj(path: Path, vertices: np.ndarray, triangles: np.ndarray, uvs: np.ndarray) -> None:
@@ -63,8 +69,8 @@ def tap(
     import zmq
     from PIL import Image
 
-    if topic not in ("frame", "mesh"):
-        raise FacerigError(f"--topic must be frame or mesh, not {topic!r}")
+    if topic not in TOPICS:
+        raise FacerigError(f"--topic must be one of {', '.join(TOPICS)}, not {topic!r}")
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     ctx = zmq.Context.instance()
@@ -124,6 +130,7 @@ def tap(
                 res.latencies_ms.append(max(0.0, received - h["control_t"]) * 1e3)
             last_control = h["control_seq"]
             res.frames += 1
+            res.payload_bytes += len(msg.jpeg or b"")
             res.elapsed_s = now - first_at
             if out is not None:
                 res.saved.append(_save(msg, out, topology, Image))
@@ -139,7 +146,10 @@ def tap(
 
 def _save(msg: stream.Message, out: Path | None, topology: stream.Message | None, Image) -> Path:
     seq = msg.header["seq"]
-    if msg.topic == stream.FRAME:
+    if msg.jpeg is not None:
+        path = out / f"frame_{seq:06d}.jpg"
+        path.write_bytes(msg.jpeg)  # as sent: no re-encode
+    elif msg.topic == stream.FRAME:
         path = out / f"frame_{seq:06d}.png"
         Image.fromarray(np.ascontiguousarray(msg.pixels[..., :3])).save(path)
     else:

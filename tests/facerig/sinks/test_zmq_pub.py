@@ -124,3 +124,97 @@ def test_tap_saves_one_mesh_as_obj(tmp_path):
     assert res.frames == 1 and len(res.saved) == 1 and res.saved[0].suffix == ".obj"
     text = res.saved[0].read_text()
     assert text.count("\nv ") + text.startswith("v ") == 4 and text.count("\nf ") == 2 and "vt " in text
+
+
+# -- the jpeg topic: encoded only while a subscription matches it -----------------------------------------
+def subscriber(sink: ZMQPubSink, *topics: bytes):
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    for topic in topics:
+        sub.setsockopt(zmq.SUBSCRIBE, topic)
+    sub.connect(sink.bound_endpoint)
+    return sub
+
+
+def test_no_jpeg_is_encoded_without_a_jpeg_subscriber_and_frame_subscribers_get_no_jpeg():
+    sink = start_sink()
+    stop = threading.Event()
+    feeder = feed(sink, stop)
+    sub = subscriber(sink, stream.FRAME, stream.MESH)
+    try:
+        assert wait_for(lambda: sink.stats()["subscriptions"].get("frame") == 1)
+        skipped0 = sink.stats()["jpeg"]["skipped"]
+        topics = set()
+        while len(topics) < 2 or sink.stats()["jpeg"]["skipped"] < skipped0 + 10:
+            assert sub.poll(int(HANG_GUARD_S * 1000)), "nothing arrived"
+            topics.add(stream.decode(sub.recv_multipart()).topic)
+        jpeg = sink.stats()["jpeg"]
+        assert jpeg["encoded"] == 0 and jpeg["encode_ms_p50"] is None  # frames went out, none was encoded
+        assert topics <= {stream.FRAME, stream.MESH, stream.TOPOLOGY}  # "frame" does not match "jpeg"
+    finally:
+        sub.close(0)
+        stop.set()
+        feeder.join()
+        sink.stop()
+
+
+def test_a_jpeg_subscriber_gets_jpeg_frames_with_the_frame_header_and_encoding_stops_when_it_leaves():
+    sink = start_sink(jpeg_quality=90)
+    stop = threading.Event()
+    feeder = feed(sink, stop)
+    sub = subscriber(sink, stream.JPEG)
+    try:
+        assert sub.poll(int(HANG_GUARD_S * 1000)), "no jpeg arrived"
+        msg = stream.decode(sub.recv_multipart(), decode_jpeg=True)
+        h = msg.header
+        assert msg.topic == stream.JPEG and h["format"] == "jpeg"
+        assert set(h) == {"v", "seq", "t", "width", "height", "format", "latents", "control_seq", "control_t"}
+        assert (h["width"], h["height"]) == (4, 4) and h["latents"] == {"mouth": [0.0, 1.0]}
+        assert h["control_seq"] == h["seq"] and msg.pixels.shape == (4, 4, 3) and msg.pixels.max() < 8
+        st = sink.stats()
+        assert st["subscriptions"] == {"jpeg": 1} and st["jpeg"]["encoded"] >= 1
+        assert st["jpeg"]["encode_ms_p50"] is not None
+        sub.close(0)
+        assert wait_for(lambda: sink.stats()["subscriptions"] == {})
+        encoded, skipped = sink.stats()["jpeg"]["encoded"], sink.stats()["jpeg"]["skipped"]
+        assert wait_for(lambda: sink.stats()["jpeg"]["skipped"] >= skipped + 10)
+        assert sink.stats()["jpeg"]["encoded"] <= encoded + 1  # at most the frame in flight when it left
+    finally:
+        sub.close(0)
+        stop.set()
+        feeder.join()
+        sink.stop()
+
+
+def test_a_subscription_to_everything_matches_the_jpeg_topic_too():
+    """ZeroMQ matches prefixes: a subscriber to "" receives jpeg messages, so they are encoded for it."""
+    sink = start_sink()
+    stop = threading.Event()
+    feeder = feed(sink, stop)
+    sub = subscriber(sink, b"")
+    try:
+        topics = set()
+        while stream.JPEG not in topics:
+            assert sub.poll(int(HANG_GUARD_S * 1000)), "nothing arrived"
+            topics.add(stream.decode(sub.recv_multipart()).topic)
+        assert sink.jpeg_wanted() and sink.stats()["jpeg"]["encoded"] >= 1
+    finally:
+        sub.close(0)
+        stop.set()
+        feeder.join()
+        sink.stop()
+
+
+def test_tap_saves_jpeg_frames_as_sent(tmp_path):
+    sink = start_sink()
+    stop = threading.Event()
+    feeder = feed(sink, stop)
+    try:
+        res = tap(sink.bound_endpoint, "jpeg", frames=3, out=tmp_path, timeout=HANG_GUARD_S)
+    finally:
+        stop.set()
+        feeder.join()
+        sink.stop()
+    assert res.frames == 3 and [p.suffix for p in res.saved] == [".jpg"] * 3
+    assert res.payload_bytes == sum(p.stat().st_size for p in res.saved) and "KB per frame" in res.summary()
+    assert all(p.read_bytes()[:2] == b"\xff\xd8" for p in res.saved)

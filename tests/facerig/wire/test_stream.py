@@ -50,3 +50,54 @@ def test_mesh_and_topology_round_trip():
 def test_malformed_messages_raise_wire_error(parts, message):
     with pytest.raises(stream.WireError, match=message):
         stream.decode(parts)
+
+
+def _face(h: int = 48, w: int = 64) -> np.ndarray:
+    """Smooth gradients and a block: what JPEG keeps well, so the round trip can be checked closely."""
+    y, x = np.mgrid[0:h, 0:w]
+    px = np.stack([x * 255 // w, y * 255 // h, np.full_like(x, 128)], -1).astype(np.uint8)
+    px[10:30, 20:40] = (250, 40, 40)
+    return px
+
+
+def test_jpeg_round_trip_keeps_the_frame_header_with_format_jpeg():
+    px = _face()
+    parts = stream.encode_jpeg(px, 7, 123.5, {"eyes": (1.0, -2.0)}, 17, 100.25, quality=90)
+    assert parts[0] == b"jpeg" and len(parts) == 3 and parts[2][:2] == b"\xff\xd8"
+    msg = stream.decode([bytes(p) for p in parts])
+    assert msg.header == {"v": 1, "seq": 7, "t": 123.5, "width": 64, "height": 48, "format": "jpeg",
+                          "latents": {"eyes": [1.0, -2.0]}, "control_seq": 17, "control_t": 100.25}
+    assert msg.jpeg == parts[2] and msg.pixels is None  # kept as sent; pixels only when asked for
+    decoded = stream.decode([bytes(p) for p in parts], decode_jpeg=True).pixels
+    assert decoded.shape == px.shape and np.abs(decoded.astype(int) - px).mean() < 3
+
+
+def test_jpeg_drops_alpha_and_is_smaller_than_the_raw_frame():
+    px = np.dstack([_face(), np.full((48, 64), 7, np.uint8)])
+    parts = stream.encode_jpeg(px, 0, 0.0, {}, 0, 0.0)
+    assert len(parts[2]) < px[..., :3].nbytes / 4
+    assert stream.decode(parts, decode_jpeg=True).pixels.shape == (48, 64, 3)
+
+
+def test_a_frame_topic_message_in_jpeg_format_decodes_too():
+    """SPEC §5b lists "jpeg" among the frame topic's formats: a sender may use it there."""
+    _, header, data = stream.encode_jpeg(_face(), 1, 2.0, {}, 3, 4.0)
+    msg = stream.decode([b"frame", header, data], decode_jpeg=True)
+    assert msg.topic == b"frame" and msg.jpeg == data and msg.pixels.shape == (48, 64, 3)
+
+
+@pytest.mark.parametrize(
+    "header, payload, message",
+    [
+        ({"format": "rgb8", "width": 64, "height": 48}, b"\xff\xd8", "not 'jpeg'"),
+        ({"format": "jpeg", "width": 64, "height": 48}, b"\x89PNG....", "not a JPEG"),
+        ({"format": "jpeg", "height": 48}, b"\xff\xd8", "bad jpeg header"),
+        ({"format": "jpeg", "width": 64, "height": 48}, b"\xff\xd8garbage", "does not decode"),
+        ({"format": "jpeg", "width": 32, "height": 48}, None, "header says 32x48"),
+    ],
+)
+def test_malformed_jpeg_messages_raise_wire_error(header, payload, message):
+    if payload is None:
+        payload = stream.encode_jpeg(_face(), 0, 0.0, {}, 0, 0.0)[2]
+    with pytest.raises(stream.WireError, match=message):
+        stream.decode([b"jpeg", json.dumps({"v": 1, **header}).encode(), payload], decode_jpeg=True)
