@@ -20,6 +20,9 @@ ENDPOINT_FLAGS = {
     "zmq_in": "ZeroMQ control SUB endpoint (default tcp://127.0.0.1:5557)",
     "zmq_pull": "ZeroMQ control PULL endpoint (default tcp://127.0.0.1:5558)",
     "zmq_out": "ZeroMQ PUB endpoint for frames and meshes (default tcp://127.0.0.1:5556)",
+    "video_out": "live video out, H.264 with low-latency settings: udp://HOST:PORT for MPEG-TS over UDP (e.g. "
+                 "udp://127.0.0.1:1234; ffplay, VLC and OBS open it) or a .ts/.mp4/.mkv FILE written while serving "
+                 "(default none)",
     "web": "web control page, HOST:PORT (not built in this version: only 'none')",
     "midi": "MIDI in: all (every input port, also ones plugged in later; the default), a port NAME, or virtual "
             "(a port called facerig that other programs send to); mapping in configs/midi.toml",
@@ -61,6 +64,10 @@ def serve_config(args: argparse.Namespace):
             flag = "--" + key.replace("_", "-")
             raise FacerigError(f"{flag} {value}: this transport is not built in this version of facerig; "
                                f"use {flag} none")
+    if endpoints.video_out != "none":  # a bad URL or file kind is one line before anything loads
+        from facerig.sinks.video import parse_target
+
+        parse_target(endpoints.video_out)
     changes = {"endpoints": endpoints}
     if args.fps is not None:
         changes["fps"] = args.fps

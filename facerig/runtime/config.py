@@ -24,6 +24,7 @@ ENDPOINTS: dict[str, tuple[str, str | None]] = {
     "zmq_in": (CONTROLLERS, "zmq_sub"),
     "zmq_pull": (CONTROLLERS, "zmq_pull"),
     "zmq_out": (SINKS, "zmq"),
+    "video_out": (SINKS, "video"),
     "web": (SINKS, None),
     "midi": (CONTROLLERS, "midi"),
 }
@@ -40,6 +41,7 @@ class EndpointsConfig:
     zmq_out: str = "tcp://127.0.0.1:5556"
     web: str = "none"
     midi: str = "all"  # every input port (hot-plugged too), a port NAME, "virtual" (a port called facerig)
+    video_out: str = "none"  # H.264: udp://HOST:PORT (MPEG-TS) or a .ts/.mp4/.mkv file
 
 
 @dataclass(frozen=True)
@@ -82,12 +84,32 @@ class SinkOptions:
     queue_size: int = 2  # frames queued in front of each sink (drop oldest beyond)
     sndhwm: int = 2  # ZeroMQ PUB high-water mark, in messages per subscriber
     topology_every_s: float = 2.0
+    jpeg_quality: int = 85  # the jpeg topic (encoded only while someone subscribes to it)
+    video_crf: int = 23  # --video-out: x264 constant quality (0 lossless .. 51; lower is better)
+    video_maxrate_kbps: int = 8000  # --video-out: VBV cap on the bit rate (0 = none)
+    video_keyint_s: float = 1.0  # --video-out: at most this long between keyframes (a joining receiver waits)
+    video_preset: str = "ultrafast"  # --video-out: x264 preset (slower presets cost render-loop cores)
+    video_threads: int = 1  # --video-out: x264 threads (0 = x264's choice; the render loop shares the cores)
 
     def validate(self) -> None:
+        from facerig.sinks.video import X264_PRESETS
+
         if self.queue_size < 1:
             raise ValueError("queue_size: must be at least 1")
         if self.sndhwm < 1:
             raise ValueError("sndhwm: must be at least 1")
+        if not 1 <= self.jpeg_quality <= 95:
+            raise ValueError("jpeg_quality: must be between 1 and 95")
+        if not 0 <= self.video_crf <= 51:
+            raise ValueError("video_crf: must be between 0 and 51")
+        if self.video_maxrate_kbps < 0:
+            raise ValueError("video_maxrate_kbps: must be >= 0")
+        if not 0 < self.video_keyint_s <= 60:
+            raise ValueError("video_keyint_s: must be in (0, 60]")
+        if self.video_preset not in X264_PRESETS:
+            raise ValueError(f"video_preset: must be one of {', '.join(X264_PRESETS)}")
+        if self.video_threads < 0:
+            raise ValueError("video_threads: must be >= 0")
 
 
 @dataclass(frozen=True)
