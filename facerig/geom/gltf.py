@@ -49,7 +49,7 @@ class MorphFit:
     def reconstruct(self) -> np.ndarray:
         """(N, V, 3) float32 frames as a glTF viewer computes them from the stored float32 arrays."""
         n, k = self.weights.shape
-        flat = self.targets.reshape(k, -1)
+        flat = self.targets.reshape(k, self.base.size)
         return (self.base.reshape(1, -1) + self.weights @ flat).reshape(n, *self.base.shape).astype(np.float32)
 
 

@@ -97,9 +97,13 @@ def parse_output(out: str | os.PathLike[str]) -> OutputSpec:
     if not text:
         raise RenderError(f"--out: empty; expected {KINDS_HELP}")
     path = Path(text)
-    if text.endswith(("/", os.sep)) or path.is_dir():
-        return OutputSpec("png", path / "frame_%05d.png")
     suffix = path.suffix.lower()
+    if text.endswith(("/", os.sep)):
+        return OutputSpec("png", path / "frame_%05d.png")
+    if path.is_dir():
+        if suffix in VIDEO_FORMATS or suffix in (".glb", ".obj", ".png", ".gltf"):
+            raise RenderError(f"--out {text}: is a folder; name a file, or end it with / for PNG frames in it")
+        return OutputSpec("png", path / "frame_%05d.png")
     if suffix in VIDEO_FORMATS:
         return OutputSpec("video", path, VIDEO_FORMATS[suffix])
     if suffix == ".glb":
@@ -107,8 +111,8 @@ def parse_output(out: str | os.PathLike[str]) -> OutputSpec:
     if suffix in (".obj", ".png"):
         if _pattern(path.name, text):
             return OutputSpec(suffix[1:], path)
-        kind = "OBJ" if suffix == ".obj" else "PNG"
-        raise RenderError(f"--out {text}: a {kind} sequence needs a frame-number pattern in the name, such as "
+        kind = "an OBJ" if suffix == ".obj" else "a PNG"
+        raise RenderError(f"--out {text}: {kind} sequence needs a frame-number pattern in the name, such as "
                           f"{path.stem}_%04d{suffix}" + (" (or a folder ending in / for frame_%05d.png)"
                                                          if suffix == ".png" else ""))
     if suffix == ".gltf":
