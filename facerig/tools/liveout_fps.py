@@ -1,0 +1,285 @@
+"""Received fps of ``facerig serve`` with each live output on against off, measured in one run (issue 13).
+
+``python -m facerig.tools.liveout_fps [--head DIR] [--frames N] [--rounds R] [--fps F | --unpaced] [--json FILE]``
+
+Each round serves the head once per setting, in turn, through the real server (the one ``facerig serve``
+runs), and measures the same window of frames:
+
+- ``off``: the ZeroMQ frame stream only, with one frame subscriber (what every setting has);
+- ``video``: plus ``--video-out udp://127.0.0.1:PORT`` (H.264, MPEG-TS over UDP), with a receiver that
+  drains the datagrams (a player would decode them on its own machine);
+- ``jpeg``: plus a subscriber to the ``jpeg`` topic, so the PUB sink JPEG-encodes every frame.
+
+A sender moves both regions' latents every 5 ms along a Lissajous path (ZeroMQ PUSH into the server's
+PULL), so every frame decodes and blends, as when a performer drives the face.  ``fps`` is the frames the
+frame subscriber received per second of the window (``fps_rendered`` the frames the server rendered);
+``ratio`` is a setting's median fps over the rounds divided by ``off``'s.  The settings alternate within
+each round so a machine whose speed drifts (shared cores) weighs on all of them alike; compare figures
+only within one run.  Paced at ``--fps`` (default 30, as ``facerig serve``) the ratio says whether the
+output costs frames at the served rate; ``--unpaced`` renders as fast as it can and shows the headroom.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import platform
+import socket
+import statistics
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from facerig.runtime.netutil import free_port
+
+log = logging.getLogger(__name__)
+
+SETTINGS = ("off", "video", "jpeg")
+SEND_PERIOD_S = 0.005
+
+
+class _FrameCounter(threading.Thread):
+    """A ZeroMQ SUB on one topic: the ``seq`` of every message received, and the payload bytes."""
+
+    def __init__(self, endpoint: str, topic: bytes) -> None:
+        super().__init__(name=f"liveout-{topic.decode()}", daemon=True)
+        import zmq
+
+        self.sock = zmq.Context.instance().socket(zmq.SUB)
+        self.sock.setsockopt(zmq.SUBSCRIBE, topic)
+        self.sock.setsockopt(zmq.RCVHWM, 4)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.connect(endpoint)
+        self.stop = threading.Event()
+        self.lock = threading.Lock()
+        self.seqs: list[int] = []
+        self.payload_bytes: list[int] = []
+
+    def run(self) -> None:
+        from facerig.wire import stream
+
+        try:
+            while not self.stop.is_set():
+                if self.sock.poll(50):
+                    msg = stream.decode(self.sock.recv_multipart())
+                    with self.lock:
+                        self.seqs.append(int(msg.header["seq"]))
+                        self.payload_bytes.append(len(msg.jpeg or b""))
+        finally:
+            self.sock.close(0)
+
+    def in_window(self, first: int, end: int) -> list[int]:
+        with self.lock:
+            return [i for i, s in enumerate(self.seqs) if first <= s < end]
+
+
+class _UDPDrain(threading.Thread):
+    """A UDP receiver bound where the video goes: reads and counts the datagrams, as a player's socket."""
+
+    def __init__(self, port: int) -> None:
+        super().__init__(name="liveout-udp", daemon=True)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.1)
+        self.stop = threading.Event()
+        self.datagrams = 0
+        self.bytes = 0
+
+    def run(self) -> None:
+        try:
+            while not self.stop.is_set():
+                try:
+                    data = self.sock.recv(65536)
+                except TimeoutError:
+                    continue
+                self.datagrams += 1
+                self.bytes += len(data)
+        finally:
+            self.sock.close()
+
+
+class _Sender(threading.Thread):
+    """Moves every region's latents along a Lissajous path, one ZeroMQ control message every 5 ms."""
+
+    def __init__(self, endpoint: str, regions: list[str]) -> None:
+        super().__init__(name="liveout-sender", daemon=True)
+        self.endpoint, self.regions = endpoint, regions
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        import zmq
+
+        from facerig.wire.control import encode_control
+
+        sock = zmq.Context.instance().socket(zmq.PUSH)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.SNDHWM, 16)
+        sock.connect(self.endpoint)
+        t0, seq = time.monotonic(), 0
+        try:
+            while not self.stop.wait(SEND_PERIOD_S):
+                t = time.monotonic() - t0
+                seq += 1
+                msg = {name: [3.0 * math.sin(2.1 * t + k), 3.0 * math.sin(1.3 * t + 0.7 * k)]
+                       for k, name in enumerate(self.regions)}
+                try:
+                    sock.send(encode_control({**msg, "seq": seq, "t": time.time()}), zmq.NOBLOCK)
+                except zmq.Again:
+                    pass
+        finally:
+            sock.close(0)
+
+
+def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup: int = 30) -> dict[str, Any]:
+    """Serve the head with one setting for a warm-up and a window of ``frames`` frames; the window's figures."""
+    from facerig.head import demo_head_path, load_head
+    from facerig.registry import Registry
+    from facerig.runtime.config import EndpointsConfig, ServeConfig
+    from facerig.runtime.server import Server
+
+    if setting not in SETTINGS:
+        raise ValueError(f"setting must be one of {SETTINGS}")
+    pull, pub = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    video_port = free_port()
+    video_out = f"udp://127.0.0.1:{video_port}" if setting == "video" else "none"
+    cfg = ServeConfig(
+        fps=fps, status_interval_s=3600.0, show="none",
+        endpoints=EndpointsConfig(osc="none", zmq_in="none", zmq_pull=pull, zmq_out=pub, midi="none",
+                                  video_out=video_out),
+    )
+    head = load_head(head_dir or demo_head_path())
+    server = Server(cfg, head, Registry())
+    threads: list[Any] = []
+    drain = _UDPDrain(video_port) if setting == "video" else None
+    try:
+        server.start(wait_for_grids=True)
+        frames_sub = _FrameCounter(pub, b"frame")
+        threads.append(frames_sub)
+        jpeg_sub = _FrameCounter(pub, b"jpeg") if setting == "jpeg" else None
+        sender = _Sender(pull, [r.name for r in head.regions])
+        threads += [t for t in (jpeg_sub, drain, sender) if t is not None]
+        for t in threads:
+            t.start()
+        server.run(frames=warmup)  # subscribers connect, the encoder starts, grids are warm
+        seq0 = server.seq
+        sinks = {s.name: s for s in server.sinks}
+        for s in sinks.values():
+            s.send_ms.clear()
+        stats0 = {name: s.stats() for name, s in sinks.items()}
+        t0 = time.perf_counter()
+        rendered = server.run(frames=frames)
+        wall = time.perf_counter() - t0
+        seq1 = server.seq
+        stats1 = {name: s.stats() for name, s in sinks.items()}
+        send_ms = {name: list(s.send_ms) for name, s in sinks.items()}
+        guard = time.monotonic() + 5.0  # a hang guard for the window's last frames to arrive
+        while time.monotonic() < guard and not frames_sub.in_window(seq1 - 1, seq1):
+            time.sleep(0.01)
+    finally:
+        for t in threads:
+            t.stop.set()
+        for t in threads:
+            if t.is_alive():
+                t.join(2)
+        gl = server.renderer.gl_renderer if server.renderer is not None else "unknown"
+        server.close()
+    received = len(frames_sub.in_window(seq0, seq1))
+    out: dict[str, Any] = {
+        "setting": setting, "fps": round(received / wall, 2), "fps_rendered": round(rendered / wall, 2),
+        "frames": rendered, "frames_received": received, "wall_s": round(wall, 3), "gl_renderer": gl,
+        "late_frames": server.stats.late,
+    }
+    if setting == "video":
+        v0, v1 = stats0["video"], stats1["video"]
+        ms = send_ms["video"]
+        out["video"] = {
+            "encoded": v1["encoded"] - v0["encoded"], "keyframes": v1["keyframes"] - v0["keyframes"],
+            "queue_dropped": v1["queue_dropped"] - v0["queue_dropped"],
+            "refused": v1["refused"] - v0["refused"],
+            "mbit_s": round((v1["bytes"] - v0["bytes"]) * 8 / wall / 1e6, 2),
+            "encode_mux_send_ms_p50": round(float(np.median(ms)), 2) if ms else None,
+            "received_datagrams": drain.datagrams if drain else 0,
+        }
+    if setting == "jpeg":
+        j0, j1 = stats0["zmq"]["jpeg"], stats1["zmq"]["jpeg"]
+        sizes = [jpeg_sub.payload_bytes[i] for i in jpeg_sub.in_window(seq0, seq1)]
+        out["jpeg"] = {
+            "encoded": j1["encoded"] - j0["encoded"], "received": len(sizes),
+            "encode_ms_p50": stats1["zmq"]["jpeg"]["encode_ms_p50"],
+            "kb_per_frame": round(float(np.mean(sizes)) / 1024, 1) if sizes else None,
+        }
+    out["publish_ms_p50"] = round(float(np.median(send_ms["zmq"])), 2) if send_ms.get("zmq") else None
+    return out
+
+
+def run(head_dir: Path | None = None, frames: int = 300, rounds: int = 3, fps: float = 30.0,
+        settings: tuple[str, ...] = SETTINGS) -> dict[str, Any]:
+    """Every setting once per round, alternating; the rounds' figures and each setting's median."""
+    runs: list[dict[str, Any]] = []
+    for r in range(rounds):
+        for setting in settings:
+            res = measure(head_dir, setting, frames, fps)
+            res["round"] = r
+            runs.append(res)
+            log.info("round %d %-5s: %.1f fps received (%.1f rendered)", r, setting, res["fps"], res["fps_rendered"])
+    summary = {}
+    for setting in settings:
+        mine = [x for x in runs if x["setting"] == setting]
+        summary[setting] = {"fps": statistics.median(x["fps"] for x in mine),
+                            "fps_rendered": statistics.median(x["fps_rendered"] for x in mine)}
+    if "off" in summary:
+        for s in summary.values():
+            s["ratio"] = round(s["fps"] / summary["off"]["fps"], 3) if summary["off"]["fps"] else None
+    return {"fps_target": fps if fps < 1000 else "unpaced", "frames": frames, "rounds": rounds,
+            "summary": summary, "runs": runs,
+            "machine": {"cores": os.cpu_count(), "python": platform.python_version(),
+                        "gl_renderer": runs[0]["gl_renderer"] if runs else None}}
+
+
+def table(result: dict[str, Any]) -> str:
+    lines = [f"live outputs, {result['frames']} frames x {result['rounds']} rounds, fps target "
+             f"{result['fps_target']} ({result['machine']['cores']} cores, {result['machine']['gl_renderer']})",
+             f"{'setting':8} {'fps recv':>9} {'rendered':>9} {'vs off':>7}"]
+    for setting, s in result["summary"].items():
+        ratio = "-" if s.get("ratio") is None else f"{100 * s['ratio']:.1f}%"
+        lines.append(f"{setting:8} {s['fps']:9.2f} {s['fps_rendered']:9.2f} {ratio:>7}")
+    for x in result["runs"]:
+        extra = x.get("video") or x.get("jpeg") or {}
+        lines.append(f"  round {x['round']} {x['setting']:5} {x['fps']:7.2f} fps  "
+                     + " ".join(f"{k}={v}" for k, v in extra.items()))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m facerig.tools.liveout_fps", description=__doc__.split("\n\n")[0])
+    p.add_argument("--head", type=Path, help="head folder (default: the built-in demo head)")
+    p.add_argument("--frames", type=int, default=300, help="frames per window (default 300)")
+    p.add_argument("--rounds", type=int, default=3, help="rounds of every setting (default 3)")
+    p.add_argument("--fps", type=float, default=30.0, help="paced frame rate (default 30, as facerig serve)")
+    p.add_argument("--unpaced", action="store_true", help="render as fast as possible instead")
+    p.add_argument("--settings", default=",".join(SETTINGS), help=f"comma-separated subset of {','.join(SETTINGS)}")
+    p.add_argument("--json", type=Path, help="write the results as JSON")
+    args = p.parse_args(argv)
+    settings = tuple(s for s in args.settings.split(",") if s)
+    if not set(settings) <= set(SETTINGS) or args.frames < 1 or args.rounds < 1:
+        p.error(f"--settings must be a subset of {','.join(SETTINGS)}; --frames and --rounds at least 1")
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    for noisy in ("facerig.runtime.server", "facerig_controllers", "facerig.sinks", "facerig.compose"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    result = run(args.head, args.frames, args.rounds, 1000.0 if args.unpaced else args.fps, settings)
+    print(table(result))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
