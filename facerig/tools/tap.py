@@ -47,15 +47,6 @@ class TapResult:
         return f"{self.frames} frames, {self.fps:.1f} fps{size}, {lat}, missed {self.missed}, bad {self.bad}"
 
 
-def write_obj(path: Path, vertices: np.ndarray, triangles: np.ndarray, uvs: np.ndarray) -> None:
-    """An OBJ with positions and UVs (one UV per vertex, so face lines use the same index twice)."""
-    lines = ["# facerig mesh"]
-    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices]
-    lines += [f"vt {u:.6f} {v:.6f}" for u, v in uvs]
-    lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in triangles]
-    path.write_text("\n".join(lines) + "\n")
-
-
 def tap(
     endpoint: str = "tcp://127.0.0.1:5556",
     topic: str = "frame",
@@ -154,5 +145,7 @@ def _save(msg: stream.Message, out: Path | None, topology: stream.Message | None
         Image.fromarray(np.ascontiguousarray(msg.pixels[..., :3])).save(path)
     else:
         path = out / f"mesh_{seq:06d}.obj"
+        from facerig.geom.objfile import write_obj
+
         write_obj(path, msg.vertices, topology.triangles, topology.uvs)
     return path
