@@ -504,13 +504,11 @@ class MidiController(Controller):
 # -- helpers -----------------------------------------------------------------------------------------
 def _note_action(show: Any, m: NoteMap, velocity: int) -> None:
     name = m.name or None
+    vel = velocity / 127 if m.velocity else None  # the show scales the transition by it (ShowTarget)
     if m.action == "preset":
-        seconds = m.seconds
-        if m.velocity and seconds is not None:
-            seconds = seconds * (127 - velocity) / 126
-        show.preset_recall(m.name, seconds)
+        show.preset_recall(m.name, m.seconds, vel)
     elif m.action == "clip":
-        show.clip_play(m.name, m.loop)
+        show.clip_play(m.name, m.loop, vel)
     elif m.action == "clip_stop":
         show.clip_stop()
     elif m.action == "cue_go":

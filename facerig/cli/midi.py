@@ -91,8 +91,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                                                 "(default: detected)")
     le.add_argument("--step", type=positive_float, help="axis, encoder: latent units per tick (default 0.05)")
     le.add_argument("--seconds", type=_number, help="preset: transition time in seconds")
-    le.add_argument("--velocity", action="store_true", help="preset: velocity scales the transition (needs "
-                                                            "--seconds)")
+    le.add_argument("--velocity", action="store_true", help="preset, clip: the harder the hit, the quicker the "
+                                                            "transition")
     le.add_argument("--loop", action="store_true", help="clip: loop it")
     le.add_argument("--feedback", action="store_true", help="send feedback to this control (motor fader, pad light)")
     le.add_argument("--settle", type=positive_float, default=1.0,

@@ -122,8 +122,8 @@ class NoteMap:
     name: str = ""  # preset or clip name, or cue number (cue_go/cue_stop/cue_resume without one: current/next)
     channel: int | str = ANY
     seconds: float | None = None  # preset: transition time; unset = the show's default
-    velocity: bool = False  # preset: the harder the hit, the quicker: seconds * (127 - velocity) / 126
-    loop: bool = False  # clip: loop it
+    velocity: bool = False  # preset, clip: the harder the hit, the quicker the transition (the show scales it)
+    loop: bool | None = None  # clip: loop it (true) or play it once (false); unset = as show.toml says
     feedback: bool = False  # light the pad (note-on out) while its preset, clip or cue is the active one
 
     def validate(self) -> None:
@@ -136,8 +136,12 @@ class NoteMap:
         _check_channel(self.channel)
         if self.seconds is not None and not (self.seconds >= 0 and math.isfinite(self.seconds)):
             raise ValueError("seconds: must be >= 0")
-        if self.velocity and (self.action != "preset" or self.seconds is None):
-            raise ValueError("velocity: scales a preset's transition, so it needs action = \"preset\" and seconds")
+        if self.velocity and self.action not in ("preset", "clip"):
+            raise ValueError("velocity: scales the transition of a preset or clip (action = \"preset\" or \"clip\")")
+        if self.seconds is not None and self.action != "preset":
+            raise ValueError("seconds: a preset's transition time (action = \"preset\")")
+        if self.loop is not None and self.action != "clip":
+            raise ValueError("loop: plays a clip looped (action = \"clip\")")
         if self.action.startswith("cue") and self.name:
             from facerig.wire.midi import MidiFormatError, cue_key
 

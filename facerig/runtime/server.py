@@ -143,7 +143,7 @@ class Server:
             return {"bundle_timetags": cfg.osc.bundle_timetags}
         if key == "midi":
             # The show folder may hold its own midi.toml, which replaces the shipped mapping.
-            return {**dataclasses.asdict(cfg.midi), "show_dir": getattr(cfg, "show", "")}
+            return {**dataclasses.asdict(cfg.midi), "show_dir": "" if cfg.show == "none" else cfg.show}
         return {}
 
     def _configure_compute(self) -> None:

@@ -290,14 +290,14 @@ channel = 10
 """
 
 
-def test_pads_fire_show_actions_and_velocity_scales_the_transition(tmp_path):
+def test_pads_fire_show_actions_and_pass_velocity_where_asked(tmp_path):
     show = FakeShow()
     ctrl, _ = make(tmp_path, PADS, show=show)
     ctrl.feed(bytes([0x90, 36, 127, 0x90, 36, 1, 0x90, 36, 64]))
     ctrl.feed(bytes([0x90, 37, 100, 0x90, 38, 100, 0x99, 39, 100]))
     ctrl.feed(bytes([0x90, 39, 100, 0x90, 36, 0]))  # channel 1: unmapped; velocity 0 is a note-off
-    assert show.calls == [("preset_recall", "smile", 0.0), ("preset_recall", "smile", pytest.approx(1.26)),
-                          ("preset_recall", "smile", pytest.approx(0.63)), ("clip_play", "blink", True),
+    assert show.calls == [("preset_recall", "smile", 1.26, 1.0), ("preset_recall", "smile", 1.26, 1 / 127),
+                          ("preset_recall", "smile", 1.26, 64 / 127), ("clip_play", "blink", True, None),
                           ("cue_go", None), ("cue_go", "2.5")]
     assert ctrl.stats()["bad_by_reason"] == {"unmapped": 1}
 
@@ -405,7 +405,8 @@ def test_dropped_input_is_logged_rate_limited(tmp_path, caplog, monkeypatch):
     ("[[cc]]\ncontrol = 4\nbits = 14\nregion = \"eyes\"\n[[cc]]\ncontrol = 36\nregion = \"mouth\"\n",
      "cc[1] maps control 36, the LSB of cc[0]"),
     ("[[note]]\nnote = 1\naction = \"preset\"\n", "note[0].name: action 'preset' needs a name"),
-    ("[[note]]\nnote = 1\naction = \"preset\"\nname = \"a\"\nvelocity = true\n", "note[0].velocity"),
+    ("[[note]]\nnote = 1\naction = \"cue_go\"\nvelocity = true\n", "note[0].velocity"),
+    ("[[note]]\nnote = 1\naction = \"preset\"\nname = \"a\"\nloop = true\n", "note[0].loop"),
     ("[[note]]\nnote = 1\naction = \"cue_go\"\nname = \"one\"\n", "note[0].name"),
     ("[msc]\ndevice_id = 120\n", "msc.device_id"),
     ("[[cc]]\ncontrol = 4\n", "cc[0].region: missing"),

@@ -352,3 +352,91 @@ def test_midi_learn_gives_up_with_one_line(jack, tmp_path):
     _, err = proc.communicate(timeout=HANG_GUARD_S)
     assert proc.returncode == 1 and "nothing to learn within 0.5 s" in err and "Traceback" not in err
     assert not (tmp_path / "facerig-show").exists()
+
+
+SHOW = """\
+[settings]
+blend_s = 0.0
+preset_seconds = 0.0
+
+[presets.smile]
+mouth = [3.0, 1.0]
+
+[clips.talk]
+file = "talk.jsonl"
+regions = ["mouth"]
+
+[[cues]]
+number = "1.5"
+clip = "talk"
+loop = true
+"""
+SHOW_MIDI = """\
+[[note]]
+note = 36
+action = "preset"
+name = "smile"
+feedback = true
+"""
+CLIP_MOUTH = [2.5, -1.5]
+
+
+@pytest.mark.gl
+def test_msc_go_and_a_pad_drive_the_show_of_a_real_server(jack, tmp_path, synthetic_head):
+    """MSC GO from a MIDI port starts the cue's clip, whose latents reach the frame stream; a pad (mapped
+    in the show folder's own midi.toml) recalls a preset, and its light comes on at the feedback port."""
+    import json
+
+    import mido
+    import zmq
+
+    from facerig.wire import stream
+
+    show = tmp_path / "show"
+    show.mkdir()
+    (show / "show.toml").write_text(SHOW)
+    (show / "midi.toml").write_text(SHOW_MIDI)
+    with open(show / "talk.jsonl", "w") as fh:
+        for i in range(30):
+            fh.write(json.dumps({"t": i / 30, "mouth": CLIP_MOUTH}) + "\n")
+    config = tmp_path / "serve.toml"
+    config.write_text("[smoothing]\ntime_constant = 0.0\n[midi]\napi = \"jack\"\noutput = \"virtual\"\n")
+    pub = f"tcp://127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "facerig", "serve", "--head", str(synthetic_head), "--config", str(config),
+         "--show", str(show), "--midi", "virtual", "--osc", "none", "--zmq-out", pub, "--zmq-in", "none",
+         "--zmq-pull", "none"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"frame")
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.connect(pub)
+
+    def mouth_shows(want, resend) -> bool:
+        hang_guard_deadline = time.monotonic() + HANG_GUARD_S
+        next_send = 0.0
+        while time.monotonic() < hang_guard_deadline:
+            if time.monotonic() >= next_send:
+                resend()
+                next_send = time.monotonic() + 0.5
+            if sub.poll(100):
+                mouth = stream.decode(sub.recv_multipart()).header["latents"]["mouth"]
+                if all(abs(a - b) < 1e-6 for a, b in zip(mouth, want, strict=True)):
+                    return True
+        return False
+
+    lights = []
+    try:
+        assert wait_for(lambda: FACERIG_IN in jack.get_output_names() or proc.poll() is not None, poll_s=0.05)
+        assert proc.poll() is None, proc.communicate()[1]
+        with jack.open_output(FACERIG_IN) as out, jack.open_input("RtMidiOut Client:facerig", callback=lights.append):
+            go = mido.Message("sysex", data=wire.encode_msc("GO", device_id=0, command_format=0x10, cue="1.50"))
+            assert mouth_shows(CLIP_MOUTH, lambda: out.send(go)), "the cue's clip never reached the stream"
+            pad = mido.Message("note_on", note=36, velocity=100)
+            assert mouth_shows([3.0, 1.0], lambda: out.send(pad)), "the pad's preset never reached the stream"
+            assert wait_for(lambda: any(m.type == "note_on" and m.note == 36 and m.velocity == 127 for m in lights))
+    finally:
+        sub.close(0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=HANG_GUARD_S)
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    assert f"mapping {show / 'midi.toml'}" in err  # the show folder's own mapping replaced the shipped one
