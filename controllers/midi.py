@@ -6,10 +6,11 @@ without a restart; ``--midi NAME`` takes one port (an unknown name at start is a
 ports); ``--midi virtual`` opens a virtual input called ``facerig`` that other programs send to.
 
 What each control does comes from a mapping file (:mod:`facerig.control.midimap`; configs/midi.toml,
-or the show folder's own midi.toml).  rtmidi calls back on its own thread; the callback only queues the
-message, and one dispatcher thread turns a batch of messages into one :class:`ControlEvent` (newest
-value per axis) and the show calls.  :meth:`MidiController.feed` hands raw bytes to the same dispatch,
-which is how the tests drive it without a device.
+or the show folder's own midi.toml).  One reader thread takes what came in on every port from rtmidi's
+own queue (never a callback on the MIDI system's thread: see :mod:`facerig.control.midiport`), every
+2 ms, and turns each batch into one :class:`ControlEvent` (newest value per axis) and the show calls.
+:meth:`MidiController.feed` hands raw bytes to the same dispatch (:meth:`handle_raw`), which is how
+the tests drive it without a device.
 
 Bad input is counted, never fatal: unmapped controls, notes or channels (``unmapped``), malformed,
 truncated or overlong SysEx (``bad_sysex``), MSC for another device id (``msc_other_device``), show
@@ -25,7 +26,6 @@ being moved.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -46,8 +46,7 @@ from facerig.wire import midi as wire
 
 log = logging.getLogger(__name__)
 
-POLL_S = 0.2  # how soon the dispatcher notices ``stopping``
-DRAIN_MAX = 512  # messages folded into one event at most
+READ_S = 0.002  # the reader's sleep when no port had anything: the most MIDI waits before it is applied
 LOG_EVERY_S = 10.0  # a dropped-input reason is logged again at most this often
 RESYNC_S = 0.5  # a relative encoder idle this long continues from the axis's current value
 #: Messages that carry no control (clock, transport, sensing): ignored without counting them as bad.
@@ -82,7 +81,6 @@ class MidiController(Controller):
         self.ports: InputPorts | None = None
         self.out: Any = None
         self._own_inputs: set[str] = set()
-        self._queue: queue.SimpleQueue[tuple[str, Any] | None] = queue.SimpleQueue()
         self._logged: dict[str, float] = {}
         self._since_log: dict[str, int] = {}
         self._pairs = wire.Pair14()
@@ -124,12 +122,25 @@ class MidiController(Controller):
 
     # -- messages (no ports) --------------------------------------------------------------------------------
     def feed(self, data: bytes | Iterable[int], port: str = "test") -> None:
-        """Raw MIDI bytes, parsed as a port delivers them, through the same dispatch as the port callback."""
+        """A MIDI byte stream, split into messages as a MIDI system splits it, then :meth:`handle_raw`."""
         import mido
 
         parser = mido.Parser()
         parser.feed(bytes(data))
-        self.handle_messages([(port, m) for m in parser])
+        self.handle_raw([(port, m.bytes()) for m in parser])
+
+    def handle_raw(self, batch: Iterable[tuple[str, list[int] | bytes]]) -> None:
+        """(port, one message's bytes) as the ports deliver them; malformed ones are counted."""
+        import mido
+
+        messages = []
+        for port, raw in batch:
+            try:
+                messages.append((port, mido.Message.from_bytes(list(raw))))
+            except (ValueError, TypeError) as e:
+                self.count("received")
+                self._drop("bad_message", f"{bytes(raw[:8]).hex(' ')}: {e}")
+        self.handle_messages(messages)
 
     def handle_messages(self, batch: Iterable[tuple[str, Any]]) -> None:
         """A batch of (port, mido message): the axes become one event, show calls happen in order."""
@@ -383,10 +394,6 @@ class MidiController(Controller):
             self.feedback(status)
 
     # -- ports ------------------------------------------------------------------------------------------
-    def _on_port_message(self, port: str, msg: Any) -> None:
-        """rtmidi's thread: queue only (the work happens on the dispatcher)."""
-        self._queue.put((port, msg))
-
     def _open(self) -> None:
         try:
             self._open_ports()
@@ -408,7 +415,7 @@ class MidiController(Controller):
                 return
         system = self.system
         self._open_output(system)
-        self.ports = InputPorts(mode, self._on_port_message, system, exclude=lambda n: n in self._own_inputs)
+        self.ports = InputPorts(mode, system, exclude=lambda n: n in self._own_inputs)
         if mode == "virtual":
             self.ports.open_virtual(self.virtual_name)
             return
@@ -442,21 +449,11 @@ class MidiController(Controller):
 
     def _run(self) -> None:
         while not self.stopping.is_set():
-            try:
-                item = self._queue.get(timeout=POLL_S)
-            except queue.Empty:
-                continue
-            batch = []
-            while item is not None and len(batch) < DRAIN_MAX:
-                batch.append(item)
-                try:
-                    item = self._queue.get_nowait()
-                except queue.Empty:
-                    item = None
+            batch = self.ports.drain() if self.ports is not None else []
             if batch:
-                self.handle_messages(batch)
-            if item is not None:
-                self._queue.put(item)  # over DRAIN_MAX: next round
+                self.handle_raw(batch)
+            else:
+                self.stopping.wait(READ_S)
 
     def _watch(self) -> None:
         while not self.stopping.wait(self.poll_s):
@@ -470,9 +467,6 @@ class MidiController(Controller):
         if self.out is not None and (self._faders or self._pads):
             loops.append(self._feedback_loop)
         return loops
-
-    def _wake(self) -> None:
-        self._queue.put(None)
 
     def _close(self) -> None:
         if self.ports is not None:

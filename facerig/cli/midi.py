@@ -12,7 +12,6 @@ rest of the file as written.  Without a target it only shows what moves.
 from __future__ import annotations
 
 import argparse
-import queue
 import sys
 import time
 from pathlib import Path
@@ -170,8 +169,7 @@ def _learn(args: argparse.Namespace, system: Any) -> int:
 
     target = _target(args)
     out = args.out or args.show / midimap.MAPPING_NAME
-    inbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
-    ports = InputPorts(args.port, lambda port, msg: inbox.put(msg), system)
+    ports = InputPorts(args.port, system)
     try:
         if args.port == "virtual":
             ports.open_virtual()
@@ -183,13 +181,14 @@ def _learn(args: argparse.Namespace, system: Any) -> int:
     except MidiUnavailable as e:
         raise FacerigError(str(e)) from None
     try:
-        return _listen(args, target, out, ports, inbox)
+        return _listen(args, target, out, ports)
     finally:
         ports.close()
 
 
-def _listen(args: argparse.Namespace, target: tuple[str, dict[str, Any]] | None, out: Path, ports: Any,
-            inbox: queue.SimpleQueue) -> int:
+def _listen(args: argparse.Namespace, target: tuple[str, dict[str, Any]] | None, out: Path, ports: Any) -> int:
+    import mido
+
     from facerig.control import midimap
 
     learner = midimap.Learner()
@@ -214,11 +213,14 @@ def _listen(args: argparse.Namespace, target: tuple[str, dict[str, Any]] | None,
             for name in sorted(set(ports.names()) - before):
                 print(f"port {name} opened", flush=True)
             next_poll = now + 1.0
-        try:
-            msg = inbox.get(timeout=0.1)
-        except queue.Empty:
-            msg = None
-        if msg is not None:
+        batch = ports.drain()
+        if not batch:
+            time.sleep(0.01)
+        for _, raw in batch:
+            try:
+                msg = mido.Message.from_bytes(raw)
+            except ValueError:
+                continue
             moved = _feed(learner, msg)
             if moved is not None:
                 last_move = time.monotonic()

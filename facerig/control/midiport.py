@@ -10,6 +10,12 @@ Two things the libraries do not do for us:
   tries the compiled APIs in order and takes the first that works, saying once which it skipped.
 - mido neither raises nor reconnects when a device vanishes.  :class:`InputPorts` polls the port list
   and (re)opens ports that appear or come back, and closes those that went away.
+- Inputs are read from rtmidi's own queue (:class:`RtInput`), never through a callback.  A Python
+  callback (mido's ports always install one) runs on the MIDI system's thread, which on JACK is the
+  process thread: while another thread holds the GIL (a render loop does) the cycle overruns, and
+  messages were measured lost and duplicated (20 note/SysEx/note triples sent to a process whose other
+  thread held the GIL in long stretches: 46 of the first note, 9 SysEx, 5 of the second note arrived;
+  read from rtmidi's queue, all 60).  Outputs go through mido (sending runs on the caller's thread).
 """
 
 from __future__ import annotations
@@ -65,6 +71,57 @@ def _probe_skip(name: str) -> str | None:
     return None
 
 
+class RtInput:
+    """One input port read from rtmidi's queue: :meth:`poll` returns the raw messages that came in.
+
+    SysEx and MIDI Time Code are let through (rtmidi ignores them by default); active sensing is not.
+    """
+
+    QUEUE = 4096  # messages rtmidi keeps between two polls
+
+    def __init__(self, rtapi: int, name: str, virtual: bool = False) -> None:
+        import rtmidi
+
+        self.name = name
+        self._rt = rtmidi.MidiIn(rtapi=rtapi, queue_size_limit=self.QUEUE)
+        try:
+            if virtual:
+                self._rt.open_virtual_port(name)
+            else:
+                ports = self._rt.get_ports()
+                if name not in ports:
+                    raise OSError(f"no input port {name!r}")
+                self._rt.open_port(ports.index(name))
+            self._rt.ignore_types(sysex=False, timing=False, active_sense=True)
+        except BaseException:
+            self._rt.delete()
+            raise
+        self._lock = threading.Lock()
+        self.closed = False
+
+    def poll(self, limit: int = 1024) -> list[list[int]]:
+        out: list[list[int]] = []
+        with self._lock:
+            if self.closed:
+                return out
+            while len(out) < limit:
+                item = self._rt.get_message()
+                if item is None:
+                    break
+                out.append(item[0])
+        return out
+
+    def close(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            try:
+                self._rt.close_port()
+            finally:
+                self._rt.delete()
+
+
 class MidiSystem:
     """One rtmidi API, opened: lists ports and opens them through mido."""
 
@@ -74,7 +131,7 @@ class MidiSystem:
 
         self.api = api
         self._rt_name = APIS[api]
-        rtapi = getattr(rtmidi, "API_" + self._rt_name)
+        rtapi = self._rtapi = getattr(rtmidi, "API_" + self._rt_name)
         self.backend = mido.Backend("mido.backends.rtmidi", api=self._rt_name, load=True)
         # One client for listing, kept open: mido's own get_input_names() opens a new one every call,
         # which on JACK is a new client registered (and announced to every other client) per poll.
@@ -94,8 +151,8 @@ class MidiSystem:
         with self._lock:
             return list(self._out.get_ports())
 
-    def open_input(self, name: str, callback: Callable[[Any], None], virtual: bool = False) -> Any:
-        return self.backend.open_input(name, virtual=virtual, callback=callback)
+    def open_input(self, name: str, virtual: bool = False) -> RtInput:
+        return RtInput(self._rtapi, name, virtual)
 
     def open_output(self, name: str, virtual: bool = False) -> Any:
         return self.backend.open_output(name, virtual=virtual)
@@ -174,33 +231,29 @@ class InputPorts:
 
     :meth:`poll` lists the ports and opens the ones that appeared (or came back), and closes the ones
     that vanished; call it every second or so from a thread of its own (never the render thread).
-    Messages go to ``on_message(port_name, message)`` on rtmidi's thread.  ``list_ports`` and
-    ``open_port`` default to ``system``'s and exist so tests can play a device that comes and goes.
+    :meth:`drain` takes what came in on every open port.  ``list_ports`` and ``open_port`` default to
+    ``system``'s and exist so tests can play a device that comes and goes.
     """
 
-    def __init__(self, mode: str, on_message: Callable[[str, Any], None], system: MidiSystem | None = None,
+    def __init__(self, mode: str, system: MidiSystem | None = None,
                  exclude: Callable[[str], bool] = lambda name: False,
                  list_ports: Callable[[], list[str]] | None = None,
-                 open_port: Callable[[str, Callable[[Any], None]], Any] | None = None) -> None:
+                 open_port: Callable[[str], Any] | None = None) -> None:
         self.mode = mode
         self.system = system
-        self.on_message = on_message
         self.exclude = exclude
         self._list = list_ports or (system.inputs if system else list)
-        self._open_port = open_port or (lambda name, cb: system.open_input(name, cb))  # type: ignore[union-attr]
+        self._open_port = open_port or (lambda name: system.open_input(name))  # type: ignore[union-attr]
         self.ports: dict[str, Any] = {}
         self.opened = 0  # ports opened so far (reopenings included)
         self.closed = 0  # ports closed because they vanished
         self._lock = threading.Lock()
         self._failed: set[str] = set()
 
-    def _callback(self, name: str) -> Callable[[Any], None]:
-        return lambda msg: self.on_message(name, msg)
-
     def open_virtual(self, name: str = VIRTUAL_NAME) -> None:
         assert self.system is not None
         try:
-            port = self.system.open_input(name, self._callback(name), virtual=True)
+            port = self.system.open_input(name, virtual=True)
         except (SystemError, OSError, RuntimeError) as e:
             raise MidiUnavailable(f"midi: cannot open a virtual input {name!r}: {_why(e)}") from None
         with self._lock:
@@ -234,7 +287,7 @@ class InputPorts:
                 if name in self.ports:
                     continue
             try:
-                port = self._open_port(name, self._callback(name))
+                port = self._open_port(name)
             except (SystemError, OSError, RuntimeError) as e:
                 if name not in self._failed:
                     self._failed.add(name)
@@ -258,6 +311,18 @@ class InputPorts:
     def names(self) -> list[str]:
         with self._lock:
             return sorted(self.ports)
+
+    def drain(self) -> list[tuple[str, list[int]]]:
+        """(port name, raw message bytes) of everything that came in since the last call."""
+        with self._lock:
+            ports = list(self.ports.items())
+        out: list[tuple[str, list[int]]] = []
+        for name, port in ports:
+            try:
+                out += [(name, raw) for raw in port.poll()]
+            except (SystemError, OSError, RuntimeError) as e:
+                log.debug("midi: reading %r: %s", name, e)
+        return out
 
     def close(self) -> None:
         for name in self.names():

@@ -1,6 +1,6 @@
-"""The MIDI controller without MIDI hardware: real message bytes (what a port delivers, parsed by mido)
-through the dispatch the port callback uses; ports played by a fake MIDI system that comes and goes.
-Real rtmidi ports through JACK are in test_midi_jack.py."""
+"""The MIDI controller without MIDI hardware: real message bytes (what a port delivers) through the
+dispatch the port reader uses; ports played by a fake MIDI system that comes and goes.  Real rtmidi
+ports through JACK are in test_midi_jack.py."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import logging
 import textwrap
 import time
 
-import mido
 import pytest
 
 from facerig import ShowError
@@ -43,8 +42,14 @@ class FakeShow:
 
 
 class FakePort:
-    def __init__(self, name: str, callback=None) -> None:
-        self.name, self.callback, self.sent, self.closed = name, callback, [], False
+    """An input (``inbox``: raw messages a device sent, taken by poll) or an output (``sent``)."""
+
+    def __init__(self, name: str) -> None:
+        self.name, self.inbox, self.sent, self.closed = name, [], [], False
+
+    def poll(self):
+        out, self.inbox = self.inbox, []
+        return out
 
     def send(self, msg) -> None:
         self.sent.append(msg)
@@ -68,8 +73,8 @@ class FakeSystem:
     def outputs(self):
         return list(self.out_names)
 
-    def open_input(self, name, callback, virtual=False):
-        port = FakePort(name, callback)
+    def open_input(self, name, virtual=False):
+        port = FakePort(name)
         self.opened.append(port)
         return port
 
@@ -510,27 +515,30 @@ def test_pads_light_for_the_active_preset_and_cue(tmp_path):
 
 
 # -- ports (a fake MIDI system) -----------------------------------------------------------------------
-def test_the_port_callback_path_reaches_the_control_state(tmp_path):
+def test_the_port_reader_reaches_the_control_state(tmp_path):
     system = FakeSystem(inputs=["nanoKONTROL2 MIDI 1"])
     ctrl, state = make(tmp_path, FADERS, system=system)
     ctrl.start()
     try:
         (port,) = system.opened
-        parser = mido.Parser()
-        parser.feed(bytes([0xB0, 7, 127]))
-        for msg in parser:
-            port.callback(msg)  # rtmidi's thread: queued, applied by the dispatcher thread
-        assert wait_for(lambda: targets(state)["mouth"][1] == 4.0)
+        port.inbox += [[0xB0, 7, 127], [0xB0, 2, 127], [0xB0, 34, 127]]  # what rtmidi's queue holds
+        assert wait_for(lambda: targets(state) == {"eyes": (4.0, 0.0), "mouth": (0.0, 4.0)})
     finally:
         ctrl.stop()
     assert port.closed
 
 
+def test_malformed_messages_from_a_port_are_counted(tmp_path):
+    ctrl, state = make(tmp_path, FADERS)
+    ctrl.handle_raw([("p", [0x90, 200, 1]), ("p", [0xB0, 7]), ("p", [0xB0, 7, 127])])
+    assert ctrl.stats()["bad_by_reason"] == {"bad_message": 2} and targets(state)["mouth"][1] == 4.0
+
+
 def test_hot_plug_a_port_that_vanishes_and_returns_is_reopened():
     names = ["pads"]
     opened = []
-    ports = InputPorts("all", lambda port, msg: None, list_ports=lambda: list(names),
-                       open_port=lambda name, cb: opened.append(FakePort(name, cb)) or opened[-1])
+    ports = InputPorts("all", list_ports=lambda: list(names),
+                       open_port=lambda name: opened.append(FakePort(name)) or opened[-1])
     ports.poll()
     assert ports.names() == ["pads"] and ports.opened == 1
     ports.poll()
@@ -545,8 +553,8 @@ def test_hot_plug_a_port_that_vanishes_and_returns_is_reopened():
 
 def test_a_named_port_matches_without_alsa_numbers_and_is_reopened():
     names = ["nanoKONTROL2:nanoKONTROL2 MIDI 1 20:0", "Midi Through:Midi Through Port-0 14:0"]
-    ports = InputPorts("nanoKONTROL2:nanoKONTROL2 MIDI 1 20:0", lambda p, m: None, list_ports=lambda: list(names),
-                       open_port=lambda name, cb: FakePort(name, cb))
+    ports = InputPorts("nanoKONTROL2:nanoKONTROL2 MIDI 1 20:0", list_ports=lambda: list(names),
+                       open_port=FakePort)
     ports.poll()
     assert ports.names() == ["nanoKONTROL2:nanoKONTROL2 MIDI 1 20:0"]
     names[0] = "nanoKONTROL2:nanoKONTROL2 MIDI 1 24:0"  # plugged in again: ALSA gave it a new client id

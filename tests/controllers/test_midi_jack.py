@@ -199,6 +199,66 @@ def test_msc_go_and_mtc_from_a_midi_port_reach_the_show(jack, tmp_path):
         ctrl.stop()
 
 
+SENDER = """
+import sys, time, mido
+from facerig.wire import midi as wire
+b = mido.Backend("mido.backends.rtmidi", api="UNIX_JACK", load=True)
+out = b.open_output("RtMidiIn Client:facerig")
+print("ready", flush=True)
+sys.stdin.readline()
+go = mido.Message("sysex", data=wire.encode_msc("GO", cue="1"))
+for i in range(20):
+    out.send(mido.Message("note_on", note=36, velocity=100))
+    out.send(go)
+    out.send(mido.Message("note_on", note=37, velocity=100))
+    time.sleep(0.05)
+sys.stdin.readline()
+"""
+
+
+def test_no_message_is_lost_or_doubled_while_another_thread_holds_the_gil(jack, tmp_path):
+    """A Python callback on JACK's process thread (mido's ports always install one) lost and doubled
+    messages while the receiving process's other thread held the GIL, as a render loop does; the reader
+    takes them from rtmidi's own queue instead."""
+    import threading
+
+    show = RecordingShow()
+    ctrl, _ = controller(tmp_path, "virtual", text="", show=show)
+    ctrl.start()
+    stop = threading.Event()
+
+    def hog() -> None:
+        x = 0
+        while not stop.is_set():
+            for i in range(200_000):
+                x += i
+
+    sender = None
+    try:
+        assert wait_for(lambda: FACERIG_IN in jack.get_output_names())
+        sender = subprocess.Popen([sys.executable, "-c", SENDER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                  text=True)
+        assert sender.stdout.readline().strip() == "ready"
+        hogs = [threading.Thread(target=hog, daemon=True) for _ in range(2)]
+        for t in hogs:
+            t.start()
+        sender.stdin.write("go\n")
+        sender.stdin.flush()
+        assert wait_for(lambda: ctrl.stats().get("received", 0) >= 60)
+        stop.set()
+        sender.stdin.write("done\n")
+        sender.stdin.flush()
+        sender.wait(timeout=HANG_GUARD_S)
+        s = ctrl.stats()
+        assert s["received"] == 60 and s["msc"] == 20 and s["bad_by_reason"] == {"unmapped": 40}, s
+        assert show.calls == [("cue_go", "1")] * 20
+    finally:
+        stop.set()
+        if sender is not None and sender.poll() is None:
+            sender.kill()
+        ctrl.stop()
+
+
 def test_hot_plug_a_jack_port_that_vanishes_and_returns_is_reopened(jack, tmp_path):
     ctrl, state = controller(tmp_path, "all")
     ctrl.start()
