@@ -12,7 +12,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,33 +20,10 @@ from facerig.geom.projection import look_at, perspective
 from facerig.head import demo_head_path, load_head
 from facerig.tools.send import send
 from facerig.tools.tap import tap
-from helpers import free_port
+from serving import start_server, stop_server
 from waiting import HANG_GUARD_S
 
 pytestmark = pytest.mark.gl
-
-
-def start_server(head: Path, *extra: str,
-                 env: dict[str, str] | None = None) -> tuple[subprocess.Popen, int, str]:
-    osc = free_port()
-    pub = f"tcp://127.0.0.1:{free_port()}"
-    cmd = [sys.executable, "-m", "facerig", "serve", "--head", str(head), "--osc", f"127.0.0.1:{osc}",
-           "--zmq-out", pub, "--zmq-in", "none", "--zmq-pull", "none", *extra]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    return proc, osc, pub
-
-
-def stop_server(proc: subprocess.Popen) -> tuple[int, str]:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        _, err = proc.communicate(timeout=HANG_GUARD_S)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        _, err = proc.communicate()
-    return proc.returncode, err
-
-
 
 
 def frame_after(pub: str, osc: int, address: str, *args: str, frames: int = 12) -> np.ndarray:

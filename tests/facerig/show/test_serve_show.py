@@ -19,6 +19,7 @@ from facerig.head import demo_head_path
 from facerig.tools.send import send
 from facerig.wire.track import read_track
 from helpers import free_port
+from serving import answers, server_status
 from waiting import HANG_GUARD_S, wait_for
 
 pytestmark = pytest.mark.gl
@@ -96,12 +97,6 @@ def serve(show: Path | str, *extra: str) -> tuple[subprocess.Popen, int, str]:
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), osc, pub
 
 
-def status(osc: int) -> dict:
-    reply = send("/facerig/status", [], to=f"127.0.0.1:{osc}", timeout=HANG_GUARD_S)
-    assert reply is not None and reply[0] == "/facerig/status"
-    return json.loads(reply[1][0])
-
-
 def test_cues_presets_and_a_take_that_survives_sigkill(tmp_path):
     folder = make_show(tmp_path / "show")
     proc, osc, pub = serve(folder)
@@ -112,7 +107,7 @@ def test_cues_presets_and_a_take_that_survives_sigkill(tmp_path):
         # An OSC cue GO (as QLab's network cue sends it) starts the clip: its latents reach the stream.
         send("/facerig/cue/go", ["1"], to=to)
         assert stream.wait_latents(lambda lat: close_to(lat["mouth"], CLIP_MOUTH)) is not None
-        st = status(osc)["show"]
+        st = server_status(osc)["show"]
         assert st["clip"] == "talk" and st["cue"] == "1" and st["standby"] == "1.5"
 
         # A preset saved over OSC goes into show.toml (comments kept) and recalls.
@@ -129,8 +124,8 @@ def test_cues_presets_and_a_take_that_survives_sigkill(tmp_path):
 
         # A take, then SIGKILL: every frame the server reported written is in the file, which reads whole.
         send("/facerig/record/start", ["crash"], to=to)
-        assert wait_for(lambda: (status(osc)["show"]["recording"] or {}).get("written", 0) >= 15)
-        written = status(osc)["show"]["recording"]["written"]
+        assert wait_for(lambda: (server_status(osc)["show"]["recording"] or {}).get("written", 0) >= 15)
+        written = server_status(osc)["show"]["recording"]["written"]
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=HANG_GUARD_S)
     finally:
@@ -155,10 +150,10 @@ def test_sigterm_closes_the_take_and_a_second_take_gets_a_new_name(tmp_path):
     (folder / "takes" / "scene.jsonl").write_text('{"format": "facerig-take", "version": 1, "start": 0}\n')
     proc, osc, pub = serve(folder)
     try:
-        assert wait_for(lambda: proc.poll() is not None or _answers(osc))
+        assert wait_for(lambda: proc.poll() is not None or answers(osc))
         send("/facerig/record/start", ["scene"], to=f"127.0.0.1:{osc}")
-        assert wait_for(lambda: (status(osc)["show"]["recording"] or {}).get("written", 0) >= 5)
-        assert status(osc)["show"]["recording"]["take"] == "scene-2"  # never appended to the old take
+        assert wait_for(lambda: (server_status(osc)["show"]["recording"] or {}).get("written", 0) >= 5)
+        assert server_status(osc)["show"]["recording"]["take"] == "scene-2"  # never appended to the old take
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=HANG_GUARD_S)
     finally:
@@ -169,13 +164,6 @@ def test_sigterm_closes_the_take_and_a_second_take_gets_a_new_name(tmp_path):
     assert "Traceback" not in err and "take scene-2: closed" in err, err
     assert len(read_track(folder / "takes" / "scene-2.jsonl")) >= 5
     assert (folder / "takes" / "scene.jsonl").read_text().count("\n") == 1
-
-
-def _answers(osc: int) -> bool:
-    try:
-        return send("/facerig/ping", [], to=f"127.0.0.1:{osc}", timeout=0.5) is not None
-    except Exception:  # noqa: BLE001 - not listening yet
-        return False
 
 
 def test_a_show_toml_with_an_error_stops_the_start_with_one_line(tmp_path):
@@ -195,9 +183,9 @@ def test_a_show_toml_with_an_error_stops_the_start_with_one_line(tmp_path):
 def test_without_a_show_folder_nothing_is_created_and_show_commands_are_counted(tmp_path):
     proc, osc, _ = serve(tmp_path / "absent")
     try:
-        assert wait_for(lambda: proc.poll() is not None or _answers(osc))
+        assert wait_for(lambda: proc.poll() is not None or answers(osc))
         send("/facerig/cue/go", ["1"], to=f"127.0.0.1:{osc}")
-        assert wait_for(lambda: status(osc)["sources"]["osc"]["bad_by_reason"].get("unknown_cue") == 1)
+        assert wait_for(lambda: server_status(osc)["sources"]["osc"]["bad_by_reason"].get("unknown_cue") == 1)
         assert not (tmp_path / "absent").exists()
     finally:
         proc.send_signal(signal.SIGTERM)
@@ -205,11 +193,11 @@ def test_without_a_show_folder_nothing_is_created_and_show_commands_are_counted(
     assert proc.returncode == 0, err
     proc, osc, _ = serve("none")
     try:
-        assert wait_for(lambda: proc.poll() is not None or _answers(osc))
+        assert wait_for(lambda: proc.poll() is not None or answers(osc))
         assert proc.poll() is None, proc.communicate()
         send("/facerig/preset/smile", [], to=f"127.0.0.1:{osc}")
-        assert wait_for(lambda: status(osc)["sources"]["osc"]["bad_by_reason"].get("no_show") == 1)
-        assert status(osc)["show"] is None
+        assert wait_for(lambda: server_status(osc)["sources"]["osc"]["bad_by_reason"].get("no_show") == 1)
+        assert server_status(osc)["show"] is None
     finally:
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=HANG_GUARD_S)

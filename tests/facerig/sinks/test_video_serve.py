@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import signal
 import subprocess
 import sys
 
@@ -17,9 +16,9 @@ import av
 import pytest
 import zmq
 
-from facerig.tools.send import send
 from facerig.wire import stream
 from helpers import free_port
+from serving import server_status, stop_server
 from waiting import HANG_GUARD_S, wait_for
 
 pytestmark = pytest.mark.gl
@@ -34,24 +33,6 @@ def serve(head, *extra: str) -> tuple[subprocess.Popen, int, str]:
            "--zmq-out", pub, "--zmq-in", "none", "--zmq-pull", "none", "--midi", "none", "--show", "none",
            "--fps", str(FPS), "--size", f"{W}x{H}", *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), osc, pub
-
-
-def finish(proc: subprocess.Popen, stop: bool = True) -> tuple[int, str]:
-    """SIGTERM (unless ``stop`` is False: a ``--frames`` run ends by itself), then its exit code and stderr."""
-    if stop and proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        _, err = proc.communicate(timeout=HANG_GUARD_S)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        _, err = proc.communicate()
-    return proc.returncode, err
-
-
-def status(osc: int) -> dict:
-    reply = send("/facerig/status", [], to=f"127.0.0.1:{osc}", timeout=HANG_GUARD_S)
-    assert reply is not None, "no status reply"
-    return json.loads(reply[1][0])
 
 
 def wait_for_frame(pub: str, seq: int) -> None:
@@ -81,23 +62,23 @@ def live(synthetic_head):
         wait_for_frame(pub, 2 * FPS)  # two seconds in: the stream's first keyframes are long gone
         yield port, osc, pub, proc
     finally:
-        rc, err = finish(proc)
+        rc, err = stop_server(proc)
         assert rc == 0 and "Traceback" not in err, err
 
 
 def test_nobody_listening_is_counted_and_the_server_renders_on(live):
     port, osc, pub, proc = live
-    st = status(osc)
+    st = server_status(osc)
     video = st["sinks"]["video"]
     assert video["refused"] > 0 and video["encoded"] > FPS and video["keyframes"] >= 2
     before = st["frames"]
-    assert wait_for(lambda: status(osc)["frames"] > before + FPS // 2)  # still rendering
+    assert wait_for(lambda: server_status(osc)["frames"] > before + FPS // 2)  # still rendering
     assert proc.poll() is None
 
 
 def test_a_receiver_joining_mid_stream_decodes_a_picture_within_a_second_of_frames(live):
     port, osc, pub, proc = live
-    wait_for_frame(pub, status(osc)["frames"] + 7)  # somewhere in a GOP, not at a fresh start
+    wait_for_frame(pub, server_status(osc)["frames"] + 7)  # somewhere in a GOP, not at a fresh start
     url = f"udp://127.0.0.1:{port}"
     with av.open(url, format="mpegts", timeout=HANG_GUARD_S, options={"timeout": str(int(HANG_GUARD_S * 1e6))}) as c:
         v = c.streams.video[0]
@@ -145,7 +126,7 @@ def test_ffprobe_or_pyav_reads_the_live_stream(live):
 def test_a_file_written_while_serving_decodes_back_frame_for_frame(synthetic_head, tmp_path):
     out = tmp_path / "live.mp4"
     proc, _, _ = serve(synthetic_head, "--frames", "45", "--video-out", str(out))
-    rc, err = finish(proc, stop=False)
+    rc, err = stop_server(proc, stop=False)
     assert rc == 0 and "Traceback" not in err, err
     with av.open(str(out)) as c:
         frames = list(c.decode(video=0))
@@ -164,7 +145,7 @@ def _dropped(err: str) -> list[str]:
 
 def test_a_host_that_does_not_resolve_is_one_line_and_the_server_renders_on(synthetic_head):
     proc, _, _ = serve(synthetic_head, "--frames", "20", "--video-out", "udp://no-such-host.invalid:1234")
-    rc, err = finish(proc, stop=False)
+    rc, err = stop_server(proc, stop=False)
     assert rc == 0 and "Traceback" not in err, err
     lines = [line for line in err.splitlines() if "resolve" in line]
     assert len(lines) == 1 and "cannot resolve 'no-such-host.invalid'" in lines[0], err  # one line, not one a frame
