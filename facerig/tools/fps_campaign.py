@@ -1,6 +1,8 @@
-"""Received fps of ``facerig serve`` with each live output on against off, measured in one run (issue 13).
+"""Received fps of ``facerig serve`` with each live output, or every extra source, on against off, measured
+in one run (issues 11 and 13).
 
-``python -m facerig.tools.liveout_fps [--head DIR] [--frames N] [--rounds R] [--fps F | --unpaced] [--json FILE]``
+``python -m facerig.tools.fps_campaign [--head DIR] [--frames N] [--rounds R] [--fps F | --unpaced]
+[--settings off,video,jpeg,sources] [--json FILE]``
 
 Each round serves the head once per setting, in turn, through the real server (the one ``facerig serve``
 runs), and measures the same window of frames:
@@ -8,7 +10,11 @@ runs), and measures the same window of frames:
 - ``off``: the ZeroMQ frame stream only, with one frame subscriber (what every setting has);
 - ``video``: plus ``--video-out udp://127.0.0.1:PORT`` (H.264, MPEG-TS over UDP), with a receiver that
   drains the datagrams (a player would decode them on its own machine);
-- ``jpeg``: plus a subscriber to the ``jpeg`` topic, so the PUB sink JPEG-encodes every frame.
+- ``jpeg``: plus a subscriber to the ``jpeg`` topic, so the PUB sink JPEG-encodes every frame;
+- ``sources``: plus every other control source at once, each at the rate a real one sends: OSC over UDP
+  (60 messages a second, as TouchDesigner at 60 Hz), a ZeroMQ SUB (60 a second), MIDI through a real
+  rtmidi port (a 14-bit fader, 100 CC pairs a second, into ``--midi virtual`` on a private JACK server;
+  left out, and said so, where jackd is missing) and a looping clip of the show folder (an eye blink).
 
 A sender moves both regions' latents every 5 ms along a Lissajous path (ZeroMQ PUSH into the server's
 PULL), so every frame decodes and blends, as when a performer drives the face.  ``fps`` is the frames the
@@ -22,13 +28,16 @@ output costs frames at the served rate; ``--unpaced`` renders as fast as it can 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
 import os
 import platform
+import shutil
 import socket
 import statistics
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -36,11 +45,16 @@ from typing import Any
 
 import numpy as np
 
+from facerig.errors import FacerigError
 from facerig.runtime.netutil import free_port
+from facerig.tools.jack import private_jack
 
 log = logging.getLogger(__name__)
 
-SETTINGS = ("off", "video", "jpeg")
+SETTINGS = ("off", "video", "jpeg", "sources")
+SOURCE_PERIOD_S = {"osc": 1 / 60, "zmq_sub": 1 / 60, "midi": 1 / 100}
+BLINK_CLIP = [{"t": round(i / 30, 4), "eyes": [0.0, round(3.0 - 6.0 * abs(math.sin(math.pi * i / 30)), 4)]}
+              for i in range(31)]  # eyes open -> closed -> open in a second
 SEND_PERIOD_S = 0.005
 
 
@@ -137,11 +151,72 @@ class _Sender(threading.Thread):
             sock.close(0)
 
 
-def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup: int = 30) -> dict[str, Any]:
+class _SourceSender(threading.Thread):
+    """One extra control source at its own rate: OSC over UDP, ZeroMQ PUB, or MIDI CCs into a real port."""
+
+    def __init__(self, kind: str, target: str) -> None:
+        super().__init__(name=f"campaign-{kind}", daemon=True)
+        self.kind, self.target = kind, target
+        self.stop = threading.Event()
+        self.sent = 0
+
+    def run(self) -> None:
+        send, close = self._open()
+        t0 = time.monotonic()
+        try:
+            while not self.stop.wait(SOURCE_PERIOD_S[self.kind]):
+                send(math.sin(1.7 * (time.monotonic() - t0)))  # -1..1
+                self.sent += 1
+        finally:
+            close()
+
+    def _open(self):
+        if self.kind == "osc":
+            from facerig.wire.osc import encode_message
+
+            host, port = self.target.rsplit(":", 1)
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            addr = (host, int(port))
+            return (lambda x: sock.sendto(encode_message("/facerig/mouth/x", [2.0 * x]), addr)), sock.close
+        if self.kind == "zmq_sub":
+            import zmq
+
+            from facerig.wire.control import encode_control
+
+            pub = zmq.Context.instance().socket(zmq.PUB)
+            pub.setsockopt(zmq.LINGER, 0)
+            pub.connect(self.target)
+            return (lambda x: pub.send(encode_control({"eyes": [1.5 * x, 0.0]}))), lambda: pub.close(0)
+        import mido
+
+        backend = mido.Backend("mido.backends.rtmidi", api="UNIX_JACK", load=True)
+        guard = time.monotonic() + 10.0  # hang guard: facerig's virtual input registers in milliseconds
+        while self.target not in backend.get_output_names() and time.monotonic() < guard:
+            time.sleep(0.05)
+        port = backend.open_output(self.target)
+
+        def cc(x: float) -> None:  # the default mapping's 14-bit fader on CC 18/50 (mouth axis 0)
+            v = int((x + 1) / 2 * 16383)
+            port.send(mido.Message("control_change", control=18, value=v >> 7))
+            port.send(mido.Message("control_change", control=50, value=v & 0x7F))
+
+        return cc, port.close
+
+
+def _blink_show(root: Path) -> Path:
+    """A show folder with one looping clip, an eye blink."""
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "blink.jsonl").write_text("".join(json.dumps(r) + "\n" for r in BLINK_CLIP))
+    (root / "show.toml").write_text('[clips.blink]\nfile = "blink.jsonl"\nregions = ["eyes"]\nloop = true\n')
+    return root
+
+
+def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup: int = 30,
+            midi: bool = False) -> dict[str, Any]:
     """Serve the head with one setting for a warm-up and a window of ``frames`` frames; the window's figures."""
     from facerig.head import demo_head_path, load_head
     from facerig.registry import Registry
-    from facerig.runtime.config import EndpointsConfig, ServeConfig
+    from facerig.runtime.config import EndpointsConfig, MidiOptions, ServeConfig
     from facerig.runtime.server import Server
 
     if setting not in SETTINGS:
@@ -149,17 +224,30 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
     pull, pub = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     video_port = free_port()
     video_out = f"udp://127.0.0.1:{video_port}" if setting == "video" else "none"
+    sources = setting == "sources"
+    osc = f"127.0.0.1:{free_port()}" if sources else "none"
+    zmq_in = f"tcp://127.0.0.1:{free_port()}" if sources else "none"
+    show_dir = _blink_show(Path(tempfile.mkdtemp(prefix="facerig-campaign-show-"))) if sources else None
     cfg = ServeConfig(
-        fps=fps, status_interval_s=3600.0, show="none",
-        endpoints=EndpointsConfig(osc="none", zmq_in="none", zmq_pull=pull, zmq_out=pub, midi="none",
-                                  video_out=video_out),
+        fps=fps, status_interval_s=3600.0, show=str(show_dir) if show_dir else "none",
+        endpoints=EndpointsConfig(osc=osc, zmq_in=zmq_in, zmq_pull=pull, zmq_out=pub,
+                                  midi="virtual" if sources and midi else "none", video_out=video_out),
+        midi=MidiOptions(api="jack") if sources and midi else MidiOptions(),
     )
     head = load_head(head_dir or demo_head_path())
     server = Server(cfg, head, Registry())
     threads: list[Any] = []
     drain = _UDPDrain(video_port) if setting == "video" else None
+    senders: list[_SourceSender] = []
+    if sources:
+        senders = [_SourceSender("osc", osc), _SourceSender("zmq_sub", zmq_in)]
+        if midi:
+            senders.append(_SourceSender("midi", f"RtMidiIn Client:{cfg.midi.virtual_name}"))
     try:
         server.start(wait_for_grids=True)
+        if server.show is not None:
+            server.show.clip_play("blink", loop=True)
+        threads += senders
         frames_sub = _FrameCounter(pub, b"frame")
         threads.append(frames_sub)
         jpeg_sub = _FrameCounter(pub, b"jpeg") if setting == "jpeg" else None
@@ -189,7 +277,10 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
             if t.is_alive():
                 t.join(2)
         gl = server.renderer.gl_renderer if server.renderer is not None else "unknown"
+        status = server.status()
         server.close()
+        if show_dir is not None:
+            shutil.rmtree(show_dir, ignore_errors=True)
     received = len(frames_sub.in_window(seq0, seq1))
     out: dict[str, Any] = {
         "setting": setting, "fps": round(received / wall, 2), "fps_rendered": round(rendered / wall, 2),
@@ -215,6 +306,15 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
             "encode_ms_p50": stats1["zmq"]["jpeg"]["encode_ms_p50"],
             "kb_per_frame": round(float(np.mean(sizes)) / 1024, 1) if sizes else None,
         }
+    if sources:
+        mixer = status.get("mixer", {}).get("sources", {})
+        out["sources"] = {
+            "sent": {t.kind: t.sent for t in senders},
+            "messages": {name: st["messages"] for name, st in mixer.items()},  # what the control state took
+            "bad": {name: st.get("bad", 0) for name, st in status.get("sources", {}).items()},
+            "clip": (status.get("show") or {}).get("clip"),
+            "midi": "on" if midi else "off",
+        }
     out["publish_ms_p50"] = round(float(np.median(send_ms["zmq"])), 2) if send_ms.get("zmq") else None
     return out
 
@@ -222,10 +322,26 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
 def run(head_dir: Path | None = None, frames: int = 300, rounds: int = 3, fps: float = 30.0,
         settings: tuple[str, ...] = SETTINGS) -> dict[str, Any]:
     """Every setting once per round, alternating; the rounds' figures and each setting's median."""
+    with contextlib.ExitStack() as stack:
+        midi_note = "not measured"
+        if "sources" in settings:
+            try:
+                stack.enter_context(private_jack())
+                midi_note = "on: a 14-bit fader through a real rtmidi port on a private JACK server"
+            except FacerigError as exc:
+                midi_note = f"left out: {exc}"
+                log.warning("sources: MIDI %s", midi_note)
+        result = _rounds(head_dir, frames, rounds, fps, settings, midi=midi_note.startswith("on"))
+        result["midi"] = midi_note
+        return result
+
+
+def _rounds(head_dir: Path | None, frames: int, rounds: int, fps: float, settings: tuple[str, ...],
+            midi: bool) -> dict[str, Any]:
     runs: list[dict[str, Any]] = []
     for r in range(rounds):
         for setting in settings:
-            res = measure(head_dir, setting, frames, fps)
+            res = measure(head_dir, setting, frames, fps, midi=midi)
             res["round"] = r
             runs.append(res)
             log.info("round %d %-5s: %.1f fps received (%.1f rendered)", r, setting, res["fps"], res["fps_rendered"])
@@ -244,21 +360,21 @@ def run(head_dir: Path | None = None, frames: int = 300, rounds: int = 3, fps: f
 
 
 def table(result: dict[str, Any]) -> str:
-    lines = [f"live outputs, {result['frames']} frames x {result['rounds']} rounds, fps target "
+    lines = [f"outputs and sources, {result['frames']} frames x {result['rounds']} rounds, fps target "
              f"{result['fps_target']} ({result['machine']['cores']} cores, {result['machine']['gl_renderer']})",
              f"{'setting':8} {'fps recv':>9} {'rendered':>9} {'vs off':>7}"]
     for setting, s in result["summary"].items():
         ratio = "-" if s.get("ratio") is None else f"{100 * s['ratio']:.1f}%"
         lines.append(f"{setting:8} {s['fps']:9.2f} {s['fps_rendered']:9.2f} {ratio:>7}")
     for x in result["runs"]:
-        extra = x.get("video") or x.get("jpeg") or {}
+        extra = x.get("video") or x.get("jpeg") or x.get("sources") or {}
         lines.append(f"  round {x['round']} {x['setting']:5} {x['fps']:7.2f} fps  "
                      + " ".join(f"{k}={v}" for k, v in extra.items()))
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m facerig.tools.liveout_fps", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m facerig.tools.fps_campaign", description=__doc__.split("\n\n")[0])
     p.add_argument("--head", type=Path, help="head folder (default: the built-in demo head)")
     p.add_argument("--frames", type=int, default=300, help="frames per window (default 300)")
     p.add_argument("--rounds", type=int, default=3, help="rounds of every setting (default 3)")

@@ -1,0 +1,36 @@
+"""The live-output fps campaign (``python -m facerig.tools.fps_campaign``) on the synthetic head, briefly:
+what its figures are made of (frames a subscriber received in the window, the video sink's encodes and
+datagrams a receiver got, the jpeg topic's frames), never how fast anything ran (SPEC §8)."""
+
+from __future__ import annotations
+
+import pytest
+
+from facerig.tools import fps_campaign
+
+pytestmark = pytest.mark.gl
+
+
+def test_one_round_of_every_setting_reports_received_frames_and_what_each_output_did(synthetic_head):
+    res = fps_campaign.run(synthetic_head, frames=12, rounds=1, fps=30.0)
+    runs = {r["setting"]: r for r in res["runs"]}
+    assert set(runs) == set(fps_campaign.SETTINGS) and set(res["summary"]) == set(fps_campaign.SETTINGS)
+    for r in runs.values():
+        assert r["frames"] == 12 and 0 < r["frames_received"] <= 12 and r["fps"] > 0
+    video = runs["video"]["video"]
+    assert video["encoded"] >= 11 and video["received_datagrams"] > 0 and video["mbit_s"] > 0
+    assert video["refused"] == 0  # a receiver was listening
+    jpeg = runs["jpeg"]["jpeg"]
+    assert jpeg["encoded"] >= 11 and jpeg["received"] > 0 and jpeg["kb_per_frame"] > 0
+    src = runs["sources"]["sources"]
+    assert src["sent"]["osc"] > 0 and src["sent"]["zmq_sub"] > 0
+    assert src["messages"].get("osc", 0) > 0 and src["messages"].get("zmq_sub", 0) > 0  # taken, not just sent
+    assert src["clip"] == "blink"  # the looping clip was playing
+    if res["midi"].startswith("on"):  # a private JACK server where jackd is installed (CI installs it)
+        assert src["sent"]["midi"] > 0 and src["messages"].get("midi", 0) > 0
+    else:
+        assert "left out" in res["midi"] and "midi" not in src["sent"]
+    assert "jpeg" not in runs["off"] and "video" not in runs["off"] and "sources" not in runs["off"]
+    assert res["summary"]["off"]["ratio"] == 1.0
+    text = fps_campaign.table(res)
+    assert "vs off" in text and "video" in text and "jpeg" in text
