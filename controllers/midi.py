@@ -8,7 +8,8 @@ ports); ``--midi virtual`` opens a virtual input called ``facerig`` that other p
 What each control does comes from a mapping file (:mod:`facerig.control.midimap`; configs/midi.toml,
 or the show folder's own midi.toml).  One reader thread takes what came in on every port from rtmidi's
 own queue (never a callback on the MIDI system's thread: see :mod:`facerig.control.midiport`), every
-2 ms, and turns each batch into one :class:`ControlEvent` (newest value per axis) and the show calls.
+4 ms while controls move and every 20 ms after a quiet second, and turns each batch into one
+:class:`ControlEvent` (newest value per axis) and the show calls.
 :meth:`MidiController.feed` hands raw bytes to the same dispatch (:meth:`handle_raw`), which is how
 the tests drive it without a device.
 
@@ -46,7 +47,12 @@ from facerig.wire import midi as wire
 
 log = logging.getLogger(__name__)
 
-READ_S = 0.002  # the reader's sleep when no port had anything: the most MIDI waits before it is applied
+#: The reader's sleep between polls while controls move (the most a message waits, well inside a frame),
+#: and after IDLE_AFTER_S without messages.  A wake-up costs 0.1-0.2 ms of CPU on these VMs, so 2 ms
+#: polling would take 5-10% of a core; idle at 20 ms it is under 1%.
+READ_S = 0.004
+IDLE_READ_S = 0.02
+IDLE_AFTER_S = 1.0
 LOG_EVERY_S = 10.0  # a dropped-input reason is logged again at most this often
 RESYNC_S = 0.5  # a relative encoder idle this long continues from the axis's current value
 #: Messages that carry no control (clock, transport, sensing): ignored without counting them as bad.
@@ -448,12 +454,18 @@ class MidiController(Controller):
         log.info("midi: feedback out on %r", getattr(self.out, "name", name))
 
     def _run(self) -> None:
+        if self.ports is None:  # no MIDI system: nothing will ever come in
+            self.stopping.wait()
+            return
+        last = 0.0
         while not self.stopping.is_set():
-            batch = self.ports.drain() if self.ports is not None else []
+            batch = self.ports.drain()
+            now = time.monotonic()
             if batch:
+                last = now
                 self.handle_raw(batch)
             else:
-                self.stopping.wait(READ_S)
+                time.sleep(READ_S if now - last < IDLE_AFTER_S else IDLE_READ_S)  # cheaper than Event.wait
 
     def _watch(self) -> None:
         while not self.stopping.wait(self.poll_s):

@@ -136,11 +136,7 @@ class MidiSystem:
         # One client for listing, kept open: mido's own get_input_names() opens a new one every call,
         # which on JACK is a new client registered (and announced to every other client) per poll.
         self._in = rtmidi.MidiIn(rtapi=rtapi, name="facerig-ports")
-        try:
-            self._out = rtmidi.MidiOut(rtapi=rtapi, name="facerig-ports")
-        except BaseException:
-            self._in.delete()
-            raise
+        self._out: Any = None  # made when first asked: on JACK each client is woken every cycle
         self._lock = threading.Lock()
 
     def inputs(self) -> list[str]:
@@ -148,7 +144,11 @@ class MidiSystem:
             return list(self._in.get_ports())
 
     def outputs(self) -> list[str]:
+        import rtmidi
+
         with self._lock:
+            if self._out is None:
+                self._out = rtmidi.MidiOut(rtapi=self._rtapi, name="facerig-ports")
             return list(self._out.get_ports())
 
     def open_input(self, name: str, virtual: bool = False) -> RtInput:
@@ -160,6 +160,8 @@ class MidiSystem:
     def close(self) -> None:
         with self._lock:
             for rt in (self._in, self._out):
+                if rt is None:
+                    continue
                 try:
                     rt.delete()
                 except Exception:  # noqa: BLE001 - closing a dead client must not stop a shutdown
