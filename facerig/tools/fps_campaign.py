@@ -35,8 +35,10 @@ import math
 import os
 import platform
 import shutil
+import signal
 import socket
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -387,6 +389,7 @@ def main(argv: list[str] | None = None) -> int:
     if not set(settings) <= set(SETTINGS) or args.frames < 1 or args.rounds < 1:
         p.error(f"--settings must be a subset of {','.join(SETTINGS)}; --frames and --rounds at least 1")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # unwind, so servers and jackd are closed
     for noisy in ("facerig.runtime.server", "facerig_controllers", "facerig.sinks", "facerig.compose"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     result = run(args.head, args.frames, args.rounds, 1000.0 if args.unpaced else args.fps, settings)

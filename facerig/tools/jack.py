@@ -21,6 +21,17 @@ from facerig.errors import FacerigError
 START_GUARD_S = 20.0  # jackd creates its socket in well under a second; this is a hang guard
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: Linux sends it SIGTERM when this process dies, however it dies (a
+    killed campaign must not leave a JACK server behind)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 @contextlib.contextmanager
 def private_jack(name: str | None = None) -> Iterator[str]:
     """Run a JACK server for the duration of the block; yields its name.  FacerigError when jackd is
@@ -30,7 +41,8 @@ def private_jack(name: str | None = None) -> Iterator[str]:
         raise FacerigError("jackd is not installed (apt-get install jackd2)")
     name = name or f"facerig-{os.getpid()}"
     proc = subprocess.Popen([jackd, "-n", name, "--no-realtime", "-d", "dummy", "-r", "48000", "-p", "256"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_die_with_parent)
     sock = f"/dev/shm/jack_{name}_{os.getuid()}_0"
     guard = time.monotonic() + START_GUARD_S
     while not os.path.exists(sock) and proc.poll() is None and time.monotonic() < guard:
