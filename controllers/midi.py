@@ -42,6 +42,7 @@ from facerig.control.midiport import (
     MidiUnavailable,
     match_port,
     open_system,
+    own_output_port,
 )
 from facerig.wire import midi as wire
 
@@ -421,7 +422,8 @@ class MidiController(Controller):
                 return
         system = self.system
         self._open_output(system)
-        self.ports = InputPorts(mode, system, exclude=lambda n: n in self._own_inputs)
+        self.ports = InputPorts(mode, system, exclude=lambda n: n in self._own_inputs
+                                or own_output_port(n, self.virtual_name))
         if mode == "virtual":
             self.ports.open_virtual(self.virtual_name)
             return
@@ -449,8 +451,8 @@ class MidiController(Controller):
                 self.out = system.open_output(found)
         except (SystemError, OSError, RuntimeError) as e:
             raise FacerigError(f"midi: cannot open the feedback output {name!r}: {e}") from None
-        # A virtual output shows up in the input list; never read our own feedback back in.
-        self._own_inputs = {n for n in set(system.inputs()) - before if self.virtual_name in n}
+        # The output shows up among the inputs (named or virtual): never read our own feedback back in.
+        self._own_inputs = set(system.inputs()) - before
         log.info("midi: feedback out on %r", getattr(self.out, "name", name))
 
     def _run(self) -> None:

@@ -15,7 +15,8 @@ Two things the libraries do not do for us:
   process thread: while another thread holds the GIL (a render loop does) the cycle overruns, and
   messages were measured lost and duplicated (20 note/SysEx/note triples sent to a process whose other
   thread held the GIL in long stretches: 46 of the first note, 9 SysEx, 5 of the second note arrived;
-  read from rtmidi's queue, all 60).  Outputs go through mido (sending runs on the caller's thread).
+  read from rtmidi's queue, all 60).  Outputs send on the caller's thread (:class:`RtOutput`); mido
+  parses and builds the messages.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from facerig.errors import FacerigError
 
 log = logging.getLogger(__name__)
 
-#: Config spelling -> rtmidi's API constant name (mido's backend takes the name without ``API_``).
+#: Config spelling -> rtmidi's API constant (``rtmidi.API_<name>``).
 APIS = {"alsa": "LINUX_ALSA", "jack": "UNIX_JACK", "coremidi": "MACOSX_CORE", "winmm": "WINDOWS_MM",
         "dummy": "RTMIDI_DUMMY"}
 API_CHOICES = ("auto", *APIS)
@@ -122,19 +123,64 @@ class RtInput:
                 self._rt.delete()
 
 
+OUTPUT_CLIENT = "facerig-feedback"  # the client of a feedback output to a named port
+
+
+def own_output_port(name: str, virtual_name: str = VIRTUAL_NAME) -> bool:
+    """Whether an input port is facerig's own feedback output (a sending port shows up among the inputs
+    of every program, facerig's too): never read it back in, or every pad light would press the pad."""
+    return name.startswith(OUTPUT_CLIENT) or (name.startswith("RtMidiOut Client") and virtual_name in name)
+
+
+class RtOutput:
+    """One output port: mido messages out through rtmidi (sent on the caller's thread).  A named port
+    is reached from a client called ``facerig-feedback``, a virtual one is ``RtMidiOut Client:NAME``."""
+
+    def __init__(self, rtapi: int, name: str, virtual: bool = False) -> None:
+        import rtmidi
+
+        self.name = name
+        self._rt = rtmidi.MidiOut(rtapi=rtapi, name="RtMidiOut Client" if virtual else OUTPUT_CLIENT)
+        try:
+            if virtual:
+                self._rt.open_virtual_port(name)
+            else:
+                ports = self._rt.get_ports()
+                if name not in ports:
+                    raise OSError(f"no output port {name!r}")
+                self._rt.open_port(ports.index(name), name="out")
+        except BaseException:
+            self._rt.delete()
+            raise
+        self._lock = threading.Lock()
+        self.closed = False
+
+    def send(self, msg: Any) -> None:
+        with self._lock:
+            if not self.closed:
+                self._rt.send_message(msg.bytes())
+
+    def close(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            try:
+                self._rt.close_port()
+            finally:
+                self._rt.delete()
+
+
 class MidiSystem:
-    """One rtmidi API, opened: lists ports and opens them through mido."""
+    """One rtmidi API, opened: lists its ports and opens them (:class:`RtInput`, :class:`RtOutput`)."""
 
     def __init__(self, api: str) -> None:
-        import mido
         import rtmidi
 
         self.api = api
-        self._rt_name = APIS[api]
-        rtapi = self._rtapi = getattr(rtmidi, "API_" + self._rt_name)
-        self.backend = mido.Backend("mido.backends.rtmidi", api=self._rt_name, load=True)
-        # One client for listing, kept open: mido's own get_input_names() opens a new one every call,
-        # which on JACK is a new client registered (and announced to every other client) per poll.
+        rtapi = self._rtapi = getattr(rtmidi, "API_" + APIS[api])
+        # One client for listing, kept open: mido's get_input_names() opens a new one every call, which
+        # on JACK registers a client (announced to every other client) per poll, and was seen to hang.
         self._in = rtmidi.MidiIn(rtapi=rtapi, name="facerig-ports")
         self._out: Any = None  # made when first asked: on JACK each client is woken every cycle
         self._lock = threading.Lock()
@@ -154,8 +200,8 @@ class MidiSystem:
     def open_input(self, name: str, virtual: bool = False) -> RtInput:
         return RtInput(self._rtapi, name, virtual)
 
-    def open_output(self, name: str, virtual: bool = False) -> Any:
-        return self.backend.open_output(name, virtual=virtual)
+    def open_output(self, name: str, virtual: bool = False) -> RtOutput:
+        return RtOutput(self._rtapi, name, virtual)
 
     def close(self) -> None:
         with self._lock:

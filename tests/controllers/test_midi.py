@@ -81,8 +81,9 @@ class FakeSystem:
     def open_output(self, name, virtual=False):
         port = FakePort(name)
         self.opened.append(port)
-        if virtual:
-            self.in_names.append(f"RtMidiOut Client:{name}")
+        # a sending port is among everyone's inputs, as on JACK and ALSA: a virtual one by its name, a
+        # connection to a named port by the port facerig's client makes for it
+        self.in_names.append(f"RtMidiOut Client:{name}" if virtual else "RtMidiOut Client-01:RtMidi output")
         return port
 
     def close(self) -> None:
@@ -562,12 +563,16 @@ def test_a_named_port_matches_without_alsa_numbers_and_is_reopened():
     assert ports.names() == ["nanoKONTROL2:nanoKONTROL2 MIDI 1 24:0"]
 
 
-def test_all_never_reads_its_own_feedback_output(tmp_path):
-    system = FakeSystem(inputs=["keys"])
-    ctrl, _ = make(tmp_path, FEEDBACK, system=system, output="virtual")
+@pytest.mark.parametrize("output, own", [("virtual", "RtMidiOut Client:facerig"),
+                                         ("lights", "RtMidiOut Client-01:RtMidi output")])
+def test_all_never_reads_its_own_feedback_output(tmp_path, output, own):
+    system = FakeSystem(inputs=["keys"], outputs=["lights"])
+    ctrl, _ = make(tmp_path, FEEDBACK, system=system, output=output)
     ctrl.start()
     try:
-        assert ctrl.ports.names() == ["keys"] and "RtMidiOut Client:facerig" in system.inputs()
+        assert own in system.inputs()
+        ctrl.ports.poll()
+        assert ctrl.ports.names() == ["keys"]
     finally:
         ctrl.stop()
 

@@ -297,6 +297,39 @@ def test_feedback_lights_a_pad_on_a_real_output_port(jack, tmp_path):
         ctrl.stop()
 
 
+def test_all_does_not_read_back_its_feedback_to_a_named_port(jack, tmp_path):
+    """The connection to a named output is a sending port of facerig's own, listed among the inputs:
+    read back, every pad light would press the pad again."""
+    show = RecordingShow()
+    show.preset_recall = lambda *a: show.calls.append(("preset_recall", *a))
+    status = {"show": {"preset": None}}
+    text = "[[note]]\nnote = 36\naction = \"preset\"\nname = \"smile\"\nfeedback = true\n"
+    got = []
+    with jack.open_input("pads", virtual=True, callback=got.append), jack.open_output("pad-keys", virtual=True) as out:
+        ctrl, _ = controller(tmp_path, "all", text=text, show=show, status=lambda: status,
+                             output="RtMidiIn Client:pads")
+        ctrl.start()
+        try:
+            assert "RtMidiOut Client:pad-keys" in ctrl.ports.names()
+            assert connected(out, ctrl)
+            out.send(mido_note(36))
+            assert wait_for(lambda: show.calls)
+            status["show"] = {"preset": "smile"}
+            assert wait_for(lambda: any(m.type == "note_on" and m.velocity == 127 for m in got))
+            ctrl.ports.poll()
+            assert ctrl.ports.names() == ["RtMidiOut Client:pad-keys"], ctrl.ports.names()
+            assert any(n.startswith("facerig-feedback") for n in jack.get_output_names() + jack.get_input_names())
+            assert show.calls == [("preset_recall", "smile", None, None)]  # the light pressed nothing
+        finally:
+            ctrl.stop()
+
+
+def mido_note(note: int, velocity: int = 100):
+    import mido
+
+    return mido.Message("note_on", note=note, velocity=velocity)
+
+
 # -- the real server and the CLI ---------------------------------------------------------------------
 def serve(head, tmp_path, *extra: str) -> tuple[subprocess.Popen, str]:
     config = tmp_path / "serve.toml"
