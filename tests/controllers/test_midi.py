@@ -629,3 +629,28 @@ def test_auto_falls_back_past_an_api_that_raises_system_error(monkeypatch, caplo
         midiport.open_system("alsa")
     with pytest.raises(MidiUnavailable, match="expected one of auto, alsa, jack"):
         midiport.open_system("oss")
+
+
+# -- serve config and the command line ------------------------------------------------------------------
+def test_the_midi_table_of_the_serve_config_is_checked(tmp_path):
+    from facerig.runtime.config import ServeConfig, load_serve_config
+
+    assert ServeConfig().endpoints.midi == "all" and ServeConfig().midi.api == "auto"  # SPEC §4
+    path = tmp_path / "serve.toml"
+    path.write_text('[midi]\napi = "oss"\n')
+    with pytest.raises(ConfigError, match="serve.toml: midi.api: must be one of auto, alsa, jack"):
+        load_serve_config(path)
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["midi", "list", "--api", "oss"], "midi api 'oss': expected one of auto"),
+    (["midi", "learn", "--axis", "mouth"], "expected REGION.AXIS"),
+    (["midi", "learn", "--axis", "mouth.1", "--preset", "smile"], "not allowed with argument"),
+])
+def test_facerig_midi_errors_are_one_line(argv, words):
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "facerig", *argv], capture_output=True, text=True, timeout=60)
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert res.returncode != 0 and len(lines) == 1 and words in lines[0], res.stderr
