@@ -471,12 +471,54 @@ class MidiController(Controller):
 
     def _watch(self) -> None:
         while not self.stopping.wait(self.poll_s):
-            if self.ports is not None:
+            if self.ports is not None and self.ports.mode != "virtual":
                 self.ports.poll()
+            self._watch_output()
+
+    def _named_output(self) -> bool:
+        return self.output_name not in ("none", "virtual")
+
+    def _watch_output(self) -> None:
+        """A named feedback port that went away is reopened when it comes back, as inputs are; the
+        lights and fader positions are sent again then (the device has forgotten them)."""
+        system = self.system
+        if system is None or not self._named_output():
+            return
+        try:
+            available = system.outputs()
+        except (SystemError, OSError, RuntimeError) as e:
+            log.debug("midi: listing outputs failed: %s", e)
+            return
+        with self._out_lock:
+            out = self.out
+            if out is not None and out.name not in available:
+                self.out = None
+        if out is not None and out.name not in available:
+            try:
+                out.close()
+            except Exception as e:  # noqa: BLE001 - its device is gone
+                log.debug("midi: closing the output: %s", e)
+            log.info("midi: feedback output %r went away; it is reopened when it comes back", out.name)
+            return
+        found = match_port(self.output_name, available)
+        if out is not None or found is None:
+            return
+        before = set(system.inputs())
+        try:
+            new = system.open_output(found)
+        except (SystemError, OSError, RuntimeError) as e:
+            log.debug("midi: reopening the output %r: %s", found, e)
+            return
+        self._own_inputs |= set(system.inputs()) - before
+        self._lit.clear()
+        self._device_pos.clear()
+        with self._out_lock:
+            self.out = new
+        log.info("midi: feedback output %r open again", found)
 
     def _extra_threads(self) -> list[Callable[[], None]]:
         loops: list[Callable[[], None]] = []
-        if self.ports is not None and self.ports.mode != "virtual":
+        if self.ports is not None and (self.ports.mode != "virtual" or self._named_output()):
             loops.append(self._watch)
         if self.out is not None and (self._faders or self._pads):
             loops.append(self._feedback_loop)

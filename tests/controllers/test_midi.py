@@ -577,6 +577,30 @@ def test_all_never_reads_its_own_feedback_output(tmp_path, output, own):
         ctrl.stop()
 
 
+def test_a_feedback_output_that_vanishes_and_returns_is_reopened_and_told_again(tmp_path):
+    system = FakeSystem(inputs=["keys"], outputs=["lights"])
+    ctrl, _ = make(tmp_path, FEEDBACK, system=system, output="lights")
+    ctrl.load_mapping()
+    ctrl._open()
+    try:
+        first = ctrl.out
+        ctrl.feedback({"show": {"preset": "smile"}}, now=1.0)
+        assert [(m.note, m.velocity) for m in first.sent] == [(36, 127), (38, 0)]
+        system.out_names.clear()  # unplugged
+        ctrl._watch_output()
+        assert ctrl.out is None and first.closed
+        ctrl.feedback({"show": {"preset": "smile"}}, now=2.0)  # nowhere to send: nothing breaks
+        system.out_names.append("lights")  # plugged back in
+        ctrl._watch_output()
+        assert ctrl.out is not None and ctrl.out is not first
+        ctrl.feedback({"show": {"preset": "smile"}}, now=3.0)
+        assert [(m.note, m.velocity) for m in ctrl.out.sent] == [(36, 127), (38, 0)]  # the lights again
+        ctrl.ports.poll()
+        assert ctrl.ports.names() == ["keys"]  # neither output connection is read back in
+    finally:
+        ctrl._close()
+
+
 def test_unknown_port_name_at_start_lists_the_ports(tmp_path):
     system = FakeSystem(inputs=["keys", "pads"])
     ctrl, _ = make(tmp_path, FADERS, system=system, endpoint="drums")
