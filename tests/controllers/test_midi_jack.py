@@ -2,8 +2,8 @@
 sequencer; ../shared/MEASURED.md), rtmidi's JACK API, mido on both ends.
 
 The module starts a JACK server of its own under a private name (``JACK_DEFAULT_SERVER``, inherited by
-the ``facerig serve`` subprocesses), so it neither needs nor disturbs a server someone else runs, and
-stops it at the end.  Skipped where jackd is not installed (``apt-get install jackd2``; CI installs it).
+the ``facerig serve`` subprocesses; facerig.tools.jack), so it neither needs nor disturbs a server
+someone else runs, and stops it at the end.  Skipped where jackd is not installed (``apt-get install jackd2``; CI installs it).
 Every wait is a hang guard (tests/waiting.py), never a speed claim.
 """
 
@@ -31,40 +31,20 @@ FACERIG_IN = "RtMidiIn Client:facerig"  # how facerig's virtual input looks to o
 
 @pytest.fixture(scope="module")
 def jack():
-    """A private JACK server (dummy backend) for this module; mido's backend on its JACK API."""
-    jackd = shutil.which("jackd")
-    if jackd is None:
+    """A private JACK server (dummy backend) for this module (facerig.tools.jack: it dies with this
+    process however it ends); a client of the tests' own on its JACK API."""
+    if shutil.which("jackd") is None:
         pytest.skip("jackd is not installed (apt-get install jackd2): real-port MIDI tests need a JACK server")
     import mido
 
-    name = f"facerig-test-{os.getpid()}"
-    old = {k: os.environ.get(k) for k in ("JACK_DEFAULT_SERVER", "JACK_NO_START_SERVER")}
-    proc = subprocess.Popen([jackd, "-n", name, "--no-realtime", "-d", "dummy", "-r", "48000", "-p", "256"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    socket = f"/dev/shm/jack_{name}_{os.getuid()}_0"
-    wait_for(lambda: os.path.exists(socket) or proc.poll() is not None)
-    if proc.poll() is not None:
-        pytest.fail(f"jackd did not start: {proc.stderr.read()}")
-    os.environ["JACK_DEFAULT_SERVER"] = name
-    os.environ["JACK_NO_START_SERVER"] = "1"
-    ports = None
-    try:
+    from facerig.tools.jack import private_jack
+
+    with private_jack(f"facerig-test-{os.getpid()}"):
         ports = JackPorts(mido.Backend("mido.backends.rtmidi", api="UNIX_JACK", load=True))
-        yield ports
-    finally:
-        if ports is not None:
-            ports.close()
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        proc.send_signal(signal.SIGTERM)
         try:
-            proc.wait(timeout=HANG_GUARD_S)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+            yield ports
+        finally:
+            ports.close()
 
 
 class JackPorts:
