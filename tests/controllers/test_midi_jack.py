@@ -23,6 +23,7 @@ from facerig.control.state import ControlState, SmoothingConfig
 from facerig.wire import midi as wire
 from facerig_controllers.midi import MidiController
 from helpers import free_port
+from serving import start_server
 from waiting import HANG_GUARD_S, wait_for
 
 BOUNDS = {"eyes": [[-4, 4], [-4, 4]], "mouth": [[-4, 4], [-4, 4]]}
@@ -315,10 +316,7 @@ def serve(head, tmp_path, *extra: str) -> tuple[subprocess.Popen, str]:
     config = tmp_path / "serve.toml"
     config.write_text(f"[smoothing]\ntime_constant = 0.0\n[midi]\napi = \"jack\"\nmapping = "
                       f"\"{mapping(tmp_path, FOURTEEN_BIT)}\"\n")
-    pub = f"tcp://127.0.0.1:{free_port()}"
-    cmd = [sys.executable, "-m", "facerig", "serve", "--head", str(head), "--config", str(config),
-           "--osc", f"127.0.0.1:{free_port()}", "--zmq-out", pub, "--zmq-in", "none", "--zmq-pull", "none", *extra]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    proc, _, pub = start_server(head, "--config", str(config), *extra, cwd=tmp_path)
     return proc, pub
 
 
