@@ -13,7 +13,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from facerig.registry import Registry
+    from facerig.registry import REGIONS, Registry
 
     infos = Registry().all()
     if not infos:
@@ -26,5 +26,7 @@ def run(args: argparse.Namespace) -> int:
             group = info.group
             print(f"{group}:")
         state = "ok" if info.ok else f"ERROR: {info.error}"
+        if info.ok and info.group == REGIONS:  # region models: can `facerig train` train it?
+            state += ", trainable" if info.obj.is_trainable() else ", not trainable"
         print(f"  {info.name:<{width}}  {info.distribution} {info.version}  {info.value}  {state}")
     return 0

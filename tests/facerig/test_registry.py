@@ -80,3 +80,6 @@ def test_facerig_plugins_lists_everything_without_heavy_imports():
     for name in ("pca", "osc", "zmq_sub", "zmq_pull", "zmq", "fake_region", "fake_sink"):
         assert f"  {name} " in out
     assert "broken_import" in out and "ERROR" in out
+    lines = {line.split()[0]: line for line in out.splitlines() if line.startswith("  ")}
+    assert lines["pca"].endswith("ok, trainable") and lines["fake_linear"].endswith("ok, trainable")
+    assert lines["fake_region"].endswith("ok, not trainable")  # it has no from_training hook
