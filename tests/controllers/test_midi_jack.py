@@ -24,7 +24,7 @@ from facerig.wire import midi as wire
 from facerig_controllers.midi import MidiController
 from helpers import free_port
 from serving import start_server
-from waiting import HANG_GUARD_S, wait_for
+from waiting import HANG_GUARD_S, returns, wait_for
 
 BOUNDS = {"eyes": [[-4, 4], [-4, 4]], "mouth": [[-4, 4], [-4, 4]]}
 FACERIG_IN = "RtMidiIn Client:facerig"  # how facerig's virtual input looks to other JACK clients
@@ -317,6 +317,7 @@ def serve(head, tmp_path, *extra: str) -> tuple[subprocess.Popen, str]:
     config.write_text(f"[smoothing]\ntime_constant = 0.0\n[midi]\napi = \"jack\"\nmapping = "
                       f"\"{mapping(tmp_path, FOURTEEN_BIT)}\"\n")
     proc, _, pub = start_server(head, "--config", str(config), *extra, cwd=tmp_path)
+    _SPAWNED.append(proc)
     return proc, pub
 
 
@@ -375,9 +376,31 @@ def test_serve_with_an_unknown_port_is_one_line_listing_the_ports(jack, tmp_path
     assert "Traceback" not in err
 
 
+_SPAWNED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def _reap():
+    """A facerig process a failed test leaves behind is killed: left alone it would wait forever on the
+    module's JACK server, which is gone once the module ends."""
+    yield
+    while _SPAWNED:
+        proc = _SPAWNED.pop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
 def facerig(*args: str, cwd=None, **kwargs) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "facerig", *args], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "facerig", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=cwd, **kwargs)
+    _SPAWNED.append(proc)
+    return proc
+
+
+def first_line(proc: subprocess.Popen) -> str:
+    """The process's first line of output; a failure after the hang guard (a bare readline could block)."""
+    return returns(proc.stdout.readline, what="the first line of facerig midi learn")
 
 
 def test_midi_list_prints_the_ports(jack):
@@ -394,7 +417,7 @@ def test_midi_learn_writes_a_14bit_fader_and_a_pad_into_the_show_folder(jack, tm
     show = tmp_path / "facerig-show"
     with jack.open_output("surface", virtual=True) as out:
         proc = facerig("midi", "learn", "--api", "jack", "--axis", "mouth.1", "--settle", "0.5", cwd=tmp_path)
-        assert "listening on RtMidiOut Client:surface" in proc.stdout.readline()
+        assert "listening on RtMidiOut Client:surface" in first_line(proc)
         sweep = [msg for v in range(0, 16384, 256) for msg in fourteen_bit(v)]
         send_until(out, sweep, lambda: proc.poll() is not None, every_s=2.0)  # settle is 0.5 s
         stdout, err = proc.communicate(timeout=HANG_GUARD_S)
@@ -403,7 +426,7 @@ def test_midi_learn_writes_a_14bit_fader_and_a_pad_into_the_show_folder(jack, tm
 
         proc = facerig("midi", "learn", "--api", "jack", "--preset", "smile", "--seconds", "0.5", "--velocity",
                        "--feedback", cwd=tmp_path)
-        proc.stdout.readline()
+        first_line(proc)
         send_until(out, [mido.Message("note_on", channel=9, note=40, velocity=90)], lambda: proc.poll() is not None)
         stdout, err = proc.communicate(timeout=HANG_GUARD_S)
         assert proc.returncode == 0, err
