@@ -72,41 +72,7 @@ def _probe_skip(name: str) -> str | None:
     return None
 
 
-class _RtPort:
-    """One rtmidi port, opened by name (or as a virtual port) and closed once; the lock keeps a close on
-    one thread from racing a read or a send on another."""
-
-    kind = "input"
-
-    def _open(self, rt: Any, name: str, virtual: bool, port_name: str | None = None) -> None:
-        self.name = name
-        self._rt = rt
-        try:
-            if virtual:
-                rt.open_virtual_port(name)
-            else:
-                ports = rt.get_ports()
-                if name not in ports:
-                    raise OSError(f"no {self.kind} port {name!r}")
-                rt.open_port(ports.index(name), *(() if port_name is None else (port_name,)))
-        except BaseException:
-            rt.delete()
-            raise
-        self._lock = threading.Lock()
-        self.closed = False
-
-    def close(self) -> None:
-        with self._lock:
-            if self.closed:
-                return
-            self.closed = True
-            try:
-                self._rt.close_port()
-            finally:
-                self._rt.delete()
-
-
-class RtInput(_RtPort):
+class RtInput:
     """One input port read from rtmidi's queue: :meth:`poll` returns the raw messages that came in.
 
     SysEx and MIDI Time Code are let through (rtmidi ignores them by default); active sensing is not.
@@ -117,12 +83,22 @@ class RtInput(_RtPort):
     def __init__(self, rtapi: int, name: str, virtual: bool = False) -> None:
         import rtmidi
 
-        self._open(rtmidi.MidiIn(rtapi=rtapi, queue_size_limit=self.QUEUE), name, virtual)
+        self.name = name
+        self._rt = rtmidi.MidiIn(rtapi=rtapi, queue_size_limit=self.QUEUE)
         try:
+            if virtual:
+                self._rt.open_virtual_port(name)
+            else:
+                ports = self._rt.get_ports()
+                if name not in ports:
+                    raise OSError(f"no input port {name!r}")
+                self._rt.open_port(ports.index(name))
             self._rt.ignore_types(sysex=False, timing=False, active_sense=True)
         except BaseException:
-            self.close()
+            self._rt.delete()
             raise
+        self._lock = threading.Lock()
+        self.closed = False
 
     def poll(self, limit: int = 1024) -> list[list[int]]:
         out: list[list[int]] = []
@@ -136,6 +112,16 @@ class RtInput(_RtPort):
                 out.append(item[0])
         return out
 
+    def close(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            try:
+                self._rt.close_port()
+            finally:
+                self._rt.delete()
+
 
 OUTPUT_CLIENT = "facerig-feedback"  # the client of a feedback output to a named port
 
@@ -146,22 +132,43 @@ def own_output_port(name: str, virtual_name: str = VIRTUAL_NAME) -> bool:
     return name.startswith(OUTPUT_CLIENT) or (name.startswith("RtMidiOut Client") and virtual_name in name)
 
 
-class RtOutput(_RtPort):
+class RtOutput:
     """One output port: mido messages out through rtmidi (sent on the caller's thread).  A named port
     is reached from a client called ``facerig-feedback``, a virtual one is ``RtMidiOut Client:NAME``."""
-
-    kind = "output"
 
     def __init__(self, rtapi: int, name: str, virtual: bool = False) -> None:
         import rtmidi
 
-        client = "RtMidiOut Client" if virtual else OUTPUT_CLIENT
-        self._open(rtmidi.MidiOut(rtapi=rtapi, name=client), name, virtual, port_name="out")
+        self.name = name
+        self._rt = rtmidi.MidiOut(rtapi=rtapi, name="RtMidiOut Client" if virtual else OUTPUT_CLIENT)
+        try:
+            if virtual:
+                self._rt.open_virtual_port(name)
+            else:
+                ports = self._rt.get_ports()
+                if name not in ports:
+                    raise OSError(f"no output port {name!r}")
+                self._rt.open_port(ports.index(name), name="out")
+        except BaseException:
+            self._rt.delete()
+            raise
+        self._lock = threading.Lock()
+        self.closed = False
 
     def send(self, msg: Any) -> None:
         with self._lock:
             if not self.closed:
                 self._rt.send_message(msg.bytes())
+
+    def close(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            try:
+                self._rt.close_port()
+            finally:
+                self._rt.delete()
 
 
 class MidiSystem:
