@@ -325,9 +325,9 @@ def serve(head, tmp_path, *extra: str) -> tuple[subprocess.Popen, str]:
     return proc, pub
 
 
-def frame_showing(sub, want: float, resend) -> float:
-    """mouth.1 of the first frame whose header shows ``want``; ``resend()`` every half second meanwhile
-    (see send_until)."""
+def mouth_frame(sub, matches, resend) -> list[float] | None:
+    """The mouth latents of the first received frame for which ``matches(mouth)`` holds, ``resend()``
+    every half second meanwhile (see send_until); None when the hang guard runs out."""
     from facerig.wire import stream
 
     hang_guard_deadline = time.monotonic() + HANG_GUARD_S
@@ -337,10 +337,18 @@ def frame_showing(sub, want: float, resend) -> float:
             resend()
             next_send = time.monotonic() + 0.5
         if sub.poll(100):
-            value = stream.decode(sub.recv_multipart()).header["latents"]["mouth"][1]
-            if value == pytest.approx(want, abs=1e-9):
-                return value
-    pytest.fail(f"hang guard: no frame showed mouth.1 = {want}")
+            mouth = stream.decode(sub.recv_multipart()).header["latents"]["mouth"]
+            if matches(mouth):
+                return mouth
+    return None
+
+
+def frame_showing(sub, want: float, resend) -> float:
+    """mouth.1 of the first frame whose header shows ``want``."""
+    mouth = mouth_frame(sub, lambda m: m[1] == pytest.approx(want, abs=1e-9), resend)
+    if mouth is None:
+        pytest.fail(f"hang guard: no frame showed mouth.1 = {want}")
+    return mouth[1]
 
 
 @pytest.mark.gl
@@ -488,7 +496,6 @@ def test_msc_go_and_a_pad_drive_the_show_of_a_real_server(jack, tmp_path, synthe
     import mido
     import zmq
 
-    from facerig.wire import stream
 
     show = tmp_path / "show"
     show.mkdir()
@@ -510,17 +517,8 @@ def test_msc_go_and_a_pad_drive_the_show_of_a_real_server(jack, tmp_path, synthe
     sub.connect(pub)
 
     def mouth_shows(want, resend) -> bool:
-        hang_guard_deadline = time.monotonic() + HANG_GUARD_S
-        next_send = 0.0
-        while time.monotonic() < hang_guard_deadline:
-            if time.monotonic() >= next_send:
-                resend()
-                next_send = time.monotonic() + 0.5
-            if sub.poll(100):
-                mouth = stream.decode(sub.recv_multipart()).header["latents"]["mouth"]
-                if all(abs(a - b) < 1e-6 for a, b in zip(mouth, want, strict=True)):
-                    return True
-        return False
+        close = lambda m: all(abs(a - b) < 1e-6 for a, b in zip(m, want, strict=True))  # noqa: E731
+        return mouth_frame(sub, close, resend) is not None
 
     lights = []
     try:
