@@ -30,6 +30,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
 from typing import Any, ClassVar
 
 from facerig import ControlEvent, Controller, ControllerContext, FacerigError, ShowError
@@ -55,6 +56,7 @@ READ_S = 0.004
 IDLE_READ_S = 0.02
 IDLE_AFTER_S = 1.0
 LOG_EVERY_S = 10.0  # a dropped-input reason is logged again at most this often
+LEARN_SETTLE_S = 1.0  # MIDI learn from the page: the control is taken once nothing moved for this long
 RESYNC_S = 0.5  # a relative encoder idle this long continues from the axis's current value
 #: Messages that carry no control (clock, transport, sensing): ignored without counting them as bad.
 IGNORED = frozenset({"clock", "start", "stop", "continue", "active_sensing", "reset", "songpos", "song_select",
@@ -98,6 +100,10 @@ class MidiController(Controller):
         self._sent_at: dict[int, float] = {}
         self._lit: dict[int, bool] = {}
         self._out_lock = threading.Lock()
+        self._explicit_mapping = str(opts.get("mapping", ""))
+        self._show_dir = str(opts.get("show_dir") or "")
+        self._learning: tuple[midimap.LearnRequest, midimap.Learner] | None = None
+        self._last_learn_move = 0.0
         self._set_mapping(MidiMapping())
 
     # -- mapping ------------------------------------------------------------------------------------------
@@ -150,7 +156,13 @@ class MidiController(Controller):
         self.handle_messages(messages)
 
     def handle_messages(self, batch: Iterable[tuple[str, Any]]) -> None:
-        """A batch of (port, mido message): the axes become one event, show calls happen in order."""
+        """A batch of (port, mido message): the axes become one event, show calls happen in order.
+
+        While MIDI learn from the page listens, the messages go to its learner instead (the control being
+        learnt moves nothing else meanwhile)."""
+        if self._learning is not None:
+            self._learn_feed(batch)
+            return
         axes: dict[tuple[str, int], float] = {}
         for port, msg in batch:
             self.count("received")
@@ -318,6 +330,67 @@ class MidiController(Controller):
         if tc is not None:
             self._show("timecode", lambda show: show.timecode(tc.total_seconds))
 
+    # -- MIDI learn asked for by the page (context.learn) ----------------------------------------------------
+    def _learn_feed(self, batch: Iterable[tuple[str, Any]]) -> None:
+        _, learner = self._learning  # type: ignore[misc]
+        for _, msg in batch:
+            self.count("received")
+            if msg.type == "control_change":
+                learner.feed_cc(msg.channel, msg.control, msg.value)
+            elif msg.type == "pitchwheel":
+                learner.feed_bend(msg.channel, msg.pitch)
+            else:
+                continue
+            self._last_learn_move = time.monotonic()
+            self.count("learn_messages")
+
+    def learn_tick(self, now: float | None = None) -> None:
+        """Take up a new request from the hub, and finish the current one once the control has settled (or
+        the request timed out).  Called from the reader loop, so the page never waits on MIDI."""
+        hub = self.context.learn
+        if hub is None:
+            return
+        now = time.monotonic() if now is None else now
+        request = hub.pending()
+        if request is None:
+            self._learning = None
+            return
+        if self._learning is None or self._learning[0].id != request.id:
+            self._learning = (request, midimap.Learner())
+            self._last_learn_move = 0.0
+            log.info("midi: learning the control for %s.%d (asked from the page)", request.region, request.axis)
+        learner = self._learning[1]
+        if self._last_learn_move and now - self._last_learn_move >= LEARN_SETTLE_S:
+            found = learner.control()
+            if found is not None:
+                self._learning = None
+                hub.finish(request, *self._learn_write(request, found))
+                return
+        if now >= request.deadline:
+            self._learning = None
+            hub.finish(request, False, "nothing moved on the MIDI inputs in time")
+
+    def _learn_write(self, request: midimap.LearnRequest, found: midimap.Detected) -> tuple[bool, str]:
+        """Write the learnt control into the mapping file and load it; (ok, what happened)."""
+        if self._explicit_mapping:
+            out = Path(self._explicit_mapping)
+        elif self._show_dir:
+            out = Path(self._show_dir) / midimap.MAPPING_NAME
+        else:
+            return False, f"learnt {found.summary}, but facerig serve runs without a show folder to write midi.toml to"
+        entry = {**found.keys, "region": request.region, "axis": request.axis}
+        try:
+            template = self.mapping_file if not out.exists() else None
+            midimap.add_entry(out, found.table, entry, template=template)
+            self.mapping_file = out
+            self.load_mapping()
+        except (OSError, ValueError, FacerigError) as e:
+            log.warning("midi: learning %s.%d failed: %s", request.region, request.axis, e)
+            return False, f"learnt {found.summary}, but writing {out} failed: {e}"
+        self.count("learnt")
+        log.info("midi: learnt %s for %s.%d; wrote %s", found.summary, request.region, request.axis, out)
+        return True, f"{found.summary} now drives {request.region}.{request.axis} (written to {out})"
+
     def _drop(self, reason: str, detail: str = "") -> None:
         """Count bad input; log the first of a reason, then at most one line per reason per LOG_EVERY_S."""
         self.count_bad(reason, detail)  # logs the first one
@@ -404,6 +477,7 @@ class MidiController(Controller):
     def _open(self) -> None:
         try:
             self._open_ports()
+            self._attach_learn()
         except BaseException:
             self._close()  # the server closes only controllers that started
             raise
@@ -434,6 +508,10 @@ class MidiController(Controller):
         self.ports.poll()
         if not self.ports.names():
             log.info("midi: no input ports yet (%s API); ports that appear are opened as they come", system.api)
+
+    def _attach_learn(self) -> None:
+        if self.context.learn is not None and self.ports is not None:
+            self.context.learn.attach(f"{self.endpoint} ({self.system.api if self.system else '?'})")
 
     def _open_output(self, system: MidiSystem) -> None:
         name = self.output_name
@@ -466,6 +544,8 @@ class MidiController(Controller):
             if batch:
                 last = now
                 self.handle_raw(batch)
+            if self.context.learn is not None:
+                self.learn_tick(now)
             else:
                 time.sleep(READ_S if now - last < IDLE_AFTER_S else IDLE_READ_S)  # cheaper than Event.wait
 
@@ -525,6 +605,8 @@ class MidiController(Controller):
         return loops
 
     def _close(self) -> None:
+        if self.context.learn is not None and self.ports is not None:
+            self.context.learn.detach()
         if self.ports is not None:
             self.ports.close()
         with self._out_lock:

@@ -192,7 +192,7 @@ def test_a_port_in_use_is_one_clear_line(demo_server):
     head, osc, pub, proc = demo_server
     res = subprocess.run(
         [sys.executable, "-m", "facerig", "serve", "--osc", f"127.0.0.1:{osc}", "--zmq-out", "none",
-         "--zmq-in", "none", "--zmq-pull", "none", "--frames", "1"],
+         "--zmq-in", "none", "--zmq-pull", "none", "--web", "none", "--frames", "1"],
         capture_output=True, text=True, timeout=60,
     )
     assert res.returncode != 0

@@ -23,7 +23,8 @@ ENDPOINT_FLAGS = {
     "video_out": "live video out, H.264 with low-latency settings: udp://HOST:PORT for MPEG-TS over UDP (e.g. "
                  "udp://127.0.0.1:1234; ffplay, VLC and OBS open it) or a .ts/.mp4/.mkv FILE written while serving "
                  "(default none)",
-    "web": "web control page, HOST:PORT (not built in this version: only 'none')",
+    "web": "the control page (manifolds, preview, show buttons, MIDI learn) and GET /status, HOST:PORT (default "
+           "127.0.0.1:8000; bound beyond loopback, every request needs the token printed in the log)",
     "midi": "MIDI in: all (every input port, also ones plugged in later; the default), a port NAME, or virtual "
             "(a port called facerig that other programs send to); mapping in configs/midi.toml",
 }

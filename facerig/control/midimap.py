@@ -548,3 +548,85 @@ class Learner:
         ch, note, vel = self.notes[0]
         return Detected("note", {"note": note, "channel": ch + 1},
                         f"note {note} on channel {ch + 1} (velocity {vel})")
+
+
+# -- learning asked for by another controller (the web page) -----------------------------------------------
+@dataclass(frozen=True)
+class LearnRequest:
+    """Learn the control for latent axis ``axis`` of ``region``; ``id`` tells one request from the next."""
+
+    id: int
+    region: str
+    axis: int
+    deadline: float  # monotonic time after which the MIDI controller gives up
+
+
+class LearnHub:
+    """MIDI learn from the page: the web controller asks, the MIDI controller (which owns the ports) listens.
+
+    Why a hub: controllers never reach each other; the server hands both the same hub.  One request at
+    a time (a newer one replaces an older one).  Every call is quick and thread-safe; the MIDI controller
+    polls :meth:`pending` from its reader loop, so the asker never waits on MIDI.
+    """
+
+    def __init__(self) -> None:
+        import threading
+
+        self._lock = threading.Lock()
+        self._ids = 0
+        self._request: LearnRequest | None = None
+        self._listener: str | None = None  # what serves requests ("3 input ports"); None: no MIDI input
+        self._state: dict[str, Any] = {"state": "idle"}
+
+    def attach(self, description: str) -> None:
+        """The MIDI controller is listening and can serve requests."""
+        with self._lock:
+            self._listener = description
+
+    def detach(self) -> None:
+        with self._lock:
+            self._listener = None
+            if self._request is not None:
+                self._state = {"state": "failed", "target": _axis_name(self._request), "detail": "MIDI input stopped"}
+            self._request = None
+
+    def request(self, region: str, axis: int, timeout_s: float = 20.0) -> dict[str, Any]:
+        """Start listening for the control of ``region``'s ``axis``; ValueError when no MIDI input serves it."""
+        import time
+
+        with self._lock:
+            if self._listener is None:
+                raise ValueError("no MIDI input is open (facerig serve --midi none, or no MIDI system)")
+            self._ids += 1
+            self._request = LearnRequest(self._ids, region, int(axis), time.monotonic() + float(timeout_s))
+            self._state = {"state": "listening", "target": _axis_name(self._request), "id": self._ids,
+                           "detail": "move the control through its travel, then let go"}
+            return dict(self._state)
+
+    def cancel(self) -> None:
+        with self._lock:
+            if self._request is not None:
+                self._state = {"state": "cancelled", "target": _axis_name(self._request)}
+            self._request = None
+
+    def pending(self) -> LearnRequest | None:
+        """The request to serve (the MIDI controller's side)."""
+        with self._lock:
+            return self._request
+
+    def finish(self, request: LearnRequest, ok: bool, detail: str) -> None:
+        """The MIDI controller's result for ``request`` (ignored when a newer request replaced it)."""
+        with self._lock:
+            if self._request is None or self._request.id != request.id:
+                return
+            self._request = None
+            self._state = {"state": "learnt" if ok else "failed", "target": _axis_name(request), "id": request.id,
+                           "detail": detail}
+
+    def state(self) -> dict[str, Any]:
+        with self._lock:
+            return {**self._state, "available": self._listener is not None, "input": self._listener}
+
+
+def _axis_name(r: LearnRequest) -> str:
+    return f"{r.region}.{r.axis}"

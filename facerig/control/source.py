@@ -83,11 +83,27 @@ class ShowTarget(Protocol):
     def names(self) -> dict[str, list[str]]: ...  # {"presets": [...], "clips": [...], "cues": [...]}
 
 
+class ViewSource(Protocol):
+    """What a control page shows besides the status (the web controller): the rendered frames and each
+    region's manifold.  Every call returns without waiting on the render loop, except ``wait_frame``,
+    which waits on the caller's own thread."""
+
+    def regions(self) -> dict[str, dict[str, Any]]: ...  # name -> {"dims", "bounds": [[lo, hi], ...]}
+
+    def wait_frame(self, after_seq: int, timeout: float) -> Any | None: ...  # a Frame newer than after_seq
+
+    def manifold(self, region: str, axes: tuple[int, int], cells: int, view: tuple[float, float]) -> Any | None:
+        """(cells, cells, h, w, 3) uint8 patches at the latents ``linspace(*view, cells)`` of ``axes`` (index
+        [i, j]: axis 0 at i, axis 1 at j; other axes at 0); None while the region's grid is still being built."""
+
+
 @dataclass(frozen=True)
 class ControllerContext:
     target: ControlTarget
     status: Callable[[], dict[str, Any]] = field(default=lambda: {})
     show: ShowTarget | None = None  # None: no show folder; show commands are counted as unavailable
+    view: ViewSource | None = None  # frames and manifolds for a page (None: a runtime without one)
+    learn: Any = None  # facerig.control.midimap.LearnHub: MIDI learn asked for by another controller (a page)
 
 
 class Controller(ABC):

@@ -25,21 +25,21 @@ ENDPOINTS: dict[str, tuple[str, str | None]] = {
     "zmq_pull": (CONTROLLERS, "zmq_pull"),
     "zmq_out": (SINKS, "zmq"),
     "video_out": (SINKS, "video"),
-    "web": (SINKS, None),
+    "web": (CONTROLLERS, "web"),
     "midi": (CONTROLLERS, "midi"),
 }
 
 
 @dataclass(frozen=True)
 class EndpointsConfig:
-    """SPEC §4 defaults; "none" disables one.  VMC and web arrive with later versions."""
+    """SPEC §4 defaults; "none" disables one.  VMC arrives with a later version."""
 
     osc: str = "127.0.0.1:9000"
     vmc: str = "none"
     zmq_in: str = "tcp://127.0.0.1:5557"
     zmq_pull: str = "tcp://127.0.0.1:5558"
     zmq_out: str = "tcp://127.0.0.1:5556"
-    web: str = "none"
+    web: str = "127.0.0.1:8000"  # the control page, its preview and GET /status (http://HOST:PORT/)
     midi: str = "all"  # every input port (hot-plugged too), a port NAME, "virtual" (a port called facerig)
     video_out: str = "none"  # H.264: udp://HOST:PORT (MPEG-TS) or a .ts/.mp4/.mkv file
 
@@ -77,6 +77,34 @@ class MidiOptions:
             raise ValueError("poll_s: must be positive")
         if not self.virtual_name:
             raise ValueError("virtual_name: must not be empty")
+
+
+@dataclass(frozen=True)
+class WebOptions:
+    """``[web]``: the control page (``--web HOST:PORT``).  Beyond loopback every request needs the token."""
+
+    token: str = ""  # "" = a random one at each start when bound beyond loopback (printed in the log)
+    require_token: bool = False  # ask for the token on loopback too
+    preview_fps: float = 30.0  # the most preview frames a second sent to each page
+    preview_quality: int = 80  # JPEG quality of the preview
+    preview_width: int = 512  # the preview is scaled down to at most this width (never up)
+    max_pages: int = 16  # open WebSockets (tabs) at once; more are refused with 503, counted
+    messages_per_s: float = 240.0  # per page; beyond (a burst of twice this) messages are dropped, counted
+    origins: tuple[str, ...] = ()  # extra Origins allowed besides the page's own (e.g. "https://desk.example")
+
+    def validate(self) -> None:
+        if not 0 < self.preview_fps <= 120:
+            raise ValueError("preview_fps: must be in (0, 120]")
+        if not 1 <= self.preview_quality <= 95:
+            raise ValueError("preview_quality: must be between 1 and 95")
+        if not 16 <= self.preview_width <= 8192:
+            raise ValueError("preview_width: must be between 16 and 8192")
+        if self.max_pages < 1:
+            raise ValueError("max_pages: must be at least 1")
+        if not self.messages_per_s > 0:
+            raise ValueError("messages_per_s: must be positive")
+        if self.token and (len(self.token) < 8 or not self.token.isprintable() or " " in self.token):
+            raise ValueError("token: at least 8 printable characters, no spaces")
 
 
 @dataclass(frozen=True)
@@ -138,6 +166,7 @@ class ServeConfig:
     mixer: MixerConfig = field(default_factory=MixerConfig)
     osc: OSCOptions = field(default_factory=OSCOptions)
     midi: MidiOptions = field(default_factory=MidiOptions)
+    web: WebOptions = field(default_factory=WebOptions)
     sinks: SinkOptions = field(default_factory=SinkOptions)
     render: RenderOptions = field(default_factory=RenderOptions)
     blend: BlendOptions = field(default_factory=BlendOptions)

@@ -32,11 +32,13 @@ from facerig.compose.pipeline import (
     Preparer,
     grid_for,
 )
+from facerig.control.midimap import LearnHub
 from facerig.control.source import Controller, ControllerContext
 from facerig.control.state import ControlSnapshot, ControlState
 from facerig.head import Head
 from facerig.registry import CONTROLLERS, SINKS, Registry, load_region_models
 from facerig.runtime.config import ENDPOINTS, ServeConfig
+from facerig.runtime.view import ServerView
 from facerig.show.show import Show
 from facerig.sinks.base import Frame, Sink, Topology
 
@@ -85,6 +87,10 @@ class Server:
         self.stop_event = threading.Event()
         self.grid_info: dict[str, dict[str, Any]] = {}
         self._grid_thread: threading.Thread | None = None
+        self._grids_pending: set[str] = set()
+        # What a control page reads (frames, manifolds) and MIDI learn asked for from it.
+        self.view = ServerView(self.models, self._grid, lambda name: name in self._grids_pending)
+        self.learn = LearnHub()
         self._last_applied = 0
         self._next_update = 0.0
         self._next_log: float | None = None
@@ -114,7 +120,7 @@ class Server:
             # Every [sinks] key (each sink reads its own) and the frame rate, which an encoder needs.
             sink_opts = {**dataclasses.asdict(cfg.sinks), "fps": cfg.fps}
             target = self.control if self.show is None else self.show.tap(self.control)
-            context = ControllerContext(target, self.status, show=self.show)
+            context = ControllerContext(target, self.status, show=self.show, view=self.view, learn=self.learn)
             if self.show is not None:
                 self.show.start()
             for key, (group, plugin) in ENDPOINTS.items():
@@ -144,6 +150,8 @@ class Server:
         if key == "midi":
             # The show folder may hold its own midi.toml, which replaces the shipped mapping.
             return {**dataclasses.asdict(cfg.midi), "show_dir": "" if cfg.show == "none" else cfg.show}
+        if key == "web":
+            return dataclasses.asdict(cfg.web)
         return {}
 
     def _configure_compute(self) -> None:
@@ -165,6 +173,7 @@ class Server:
         todo = [n for n, m in self.models.items() if opts.cache == "grid" and m.latent_dim == 2]
         if not todo:
             return
+        self._grids_pending = set(todo)
 
         def build() -> None:
             for name in todo:
@@ -177,9 +186,11 @@ class Server:
                     return  # shutting down: a half-built grid is dropped, nothing was cached
                 except Exception as exc:  # a grid is an optimisation: keep decoding exactly
                     log.warning("region %s: no latent grid (%s); decoding every change instead", name, exc)
+                    self._grids_pending.discard(name)
                     continue
                 with self.preparer.lock:
                     self.preparer.sources[name] = GridSource(grid)
+                self._grids_pending.discard(name)
                 self.grid_info[name] = {"cells": grid.shape[0], "seconds": round(secs, 2), "from_cache": cached}
                 log.info("region %s: latent grid %dx%d %s in %.1f s", name, *grid.shape,
                          "read from the cache" if cached else "built", secs)
@@ -189,6 +200,11 @@ class Server:
         else:
             self._grid_thread = threading.Thread(target=build, name="facerig-grids", daemon=True)
             self._grid_thread.start()
+
+    def _grid(self, name: str) -> Any | None:
+        """The region's latent grid once it is in use (for the page's manifold), else None."""
+        source = self.preparer.sources.get(name)
+        return source.grid if isinstance(source, GridSource) else None
 
     def _start_sink(self, sink: Sink) -> None:
         sink.start()
@@ -243,6 +259,7 @@ class Server:
         self.seq += 1
         for sink in self.sinks:
             sink.put(frame)
+        self.view.offer(frame)  # a reference for a page's preview, encoded (if watched) on its own thread
         if self.show is not None:
             self.show.frame_rendered(frame)  # a take's row, queued for its writer
         t3 = time.perf_counter()
@@ -428,7 +445,17 @@ class Server:
         bad = " ".join(f"{k}={v.get('bad', 0)}" for k, v in st.get("sources", {}).items()) or "-"
         return (f"fps {st.get('fps', 0):5.1f} | frame {st.get('frame_ms_p50', 0):5.1f} ms "
                 f"(p99 {st.get('frame_ms_p99', 0):5.1f}) | latency {'-' if lat is None else f'{lat:.1f} ms'} "
-                f"| dropped {drops} | bad {bad}{_holders(st.get('mixer'))}{_show_line(st.get('show'))}")
+                f"| dropped {drops} | bad {bad}{_holders(st.get('mixer'))}{_show_line(st.get('show'))}"
+                f"{_web_line(st.get('sources', {}).get('web'))}")
+
+
+def _web_line(web: dict[str, Any] | None) -> str:
+    """`` | web 2 pages, token required`` when the page is served (the token is asked for beyond loopback)."""
+    if not web:
+        return ""
+    pages = web.get("pages", 0)
+    return (f" | web {pages} page{'s' if pages != 1 else ''}"
+            f"{', token required' if web.get('token_required') else ''}")
 
 
 def _holders(mixer: dict[str, Any] | None) -> str:

@@ -1,8 +1,8 @@
-"""Received fps of ``facerig serve`` with each live output, or every extra source, on against off, measured
-in one run (issues 11 and 13).
+"""Received fps of ``facerig serve`` with each live output, or every extra source, or the web page, on against
+off, measured in one run (issues 11, 13 and 14).
 
 ``python -m facerig.tools.fps_campaign [--head DIR] [--frames N] [--rounds R] [--fps F | --unpaced]
-[--settings off,video,jpeg,sources] [--json FILE]``
+[--settings off,video,jpeg,sources,web] [--json FILE]``
 
 Each round serves the head once per setting, in turn, through the real server (the one ``facerig serve``
 runs), and measures the same window of frames:
@@ -14,7 +14,10 @@ runs), and measures the same window of frames:
 - ``sources``: plus every other control source at once, each at the rate a real one sends: OSC over UDP
   (60 messages a second, as TouchDesigner at 60 Hz), a ZeroMQ SUB (60 a second), MIDI through a real
   rtmidi port (a 14-bit fader, 100 CC pairs a second, into ``--midi virtual`` on a private JACK server;
-  left out, and said so, where jackd is missing) and a looping clip of the show folder (an eye blink).
+  left out, and said so, where jackd is missing) and a looping clip of the show folder (an eye blink);
+- ``web``: plus the control page (``--web``) open in headless Chromium (Debian's ``/usr/bin/chromium``
+  driven by Playwright, on the same machine, so its cores are the server's too), streaming the preview;
+  the page's own count of preview frames drawn gives the preview's fps in the browser.
 
 A sender moves both regions' latents every 5 ms along a Lissajous path (ZeroMQ PUSH into the server's
 PULL), so every frame decodes and blends, as when a performer drives the face.  ``fps`` is the frames the
@@ -53,7 +56,8 @@ from facerig.tools.jack import private_jack
 
 log = logging.getLogger(__name__)
 
-SETTINGS = ("off", "video", "jpeg", "sources")
+SETTINGS = ("off", "video", "jpeg", "sources", "web")
+CHROMIUM = "/usr/bin/chromium"
 SOURCE_PERIOD_S = {"osc": 1 / 60, "zmq_sub": 1 / 60, "midi": 1 / 100}
 BLINK_CLIP = [{"t": round(i / 30, 4), "eyes": [0.0, round(3.0 - 6.0 * abs(math.sin(math.pi * i / 30)), 4)]}
               for i in range(31)]  # eyes open -> closed -> open in a second
@@ -213,6 +217,58 @@ def _blink_show(root: Path) -> Path:
     return root
 
 
+class _Browser(threading.Thread):
+    """Headless Chromium with the control page open; ``ask(js)`` evaluates in the page from this thread
+    (Playwright's sync API belongs to the thread that started it)."""
+
+    def __init__(self, url: str) -> None:
+        super().__init__(name="campaign-browser", daemon=True)
+        import queue
+
+        self.url = url
+        self.jobs: queue.Queue[tuple[str, Any] | None] = queue.Queue()
+        self.ready = threading.Event()
+        self.error: BaseException | None = None
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        try:
+            from playwright.sync_api import sync_playwright
+
+            with sync_playwright() as pw:
+                browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+                page = browser.new_context(viewport={"width": 1400, "height": 900}, bypass_csp=True).new_page()
+                page.goto(self.url)
+                page.wait_for_function("window.facerigPage && window.facerigPage.ready && "
+                                       "window.facerigPage.previewFrames > 0", timeout=60_000)
+                self.ready.set()
+                while True:
+                    job = self.jobs.get()
+                    if job is None:
+                        break
+                    js, box = job
+                    box["value"] = page.evaluate(js)
+                    box["done"].set()
+                browser.close()
+        except BaseException as exc:  # noqa: BLE001 - reported by the campaign
+            self.error = exc
+            self.ready.set()
+
+    def ask(self, js: str) -> Any:
+        box: dict[str, Any] = {"done": threading.Event()}
+        self.jobs.put((js, box))
+        if not box["done"].wait(30):  # a hang guard: an evaluation takes milliseconds
+            raise FacerigError("the browser did not answer")
+        return box["value"]
+
+    def close(self) -> None:
+        self.jobs.put(None)
+        self.join(30)
+
+
+PAGE_MARK = "[window.facerigPage.previewFrames, performance.now(), window.facerigPage.previewSeq]"
+
+
 def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup: int = 30,
             midi: bool = False) -> dict[str, Any]:
     """Serve the head with one setting for a warm-up and a window of ``frames`` frames; the window's figures."""
@@ -230,9 +286,10 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
     osc = f"127.0.0.1:{free_port()}" if sources else "none"
     zmq_in = f"tcp://127.0.0.1:{free_port()}" if sources else "none"
     show_dir = _blink_show(Path(tempfile.mkdtemp(prefix="facerig-campaign-show-"))) if sources else None
+    web = f"127.0.0.1:{free_port()}" if setting == "web" else "none"
     cfg = ServeConfig(
         fps=fps, status_interval_s=3600.0, show=str(show_dir) if show_dir else "none",
-        endpoints=EndpointsConfig(osc=osc, zmq_in=zmq_in, zmq_pull=pull, zmq_out=pub,
+        endpoints=EndpointsConfig(osc=osc, zmq_in=zmq_in, zmq_pull=pull, zmq_out=pub, web=web,
                                   midi="virtual" if sources and midi else "none", video_out=video_out),
         midi=MidiOptions(api="jack") if sources and midi else MidiOptions(),
     )
@@ -241,6 +298,8 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
     threads: list[Any] = []
     drain = _UDPDrain(video_port) if setting == "video" else None
     senders: list[_SourceSender] = []
+    browser: _Browser | None = None
+    page0 = page1 = None
     if sources:
         senders = [_SourceSender("osc", osc), _SourceSender("zmq_sub", zmq_in)]
         if midi:
@@ -257,7 +316,11 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
         threads += [t for t in (jpeg_sub, drain, sender) if t is not None]
         for t in threads:
             t.start()
+        if setting == "web":
+            browser = _page_open(server, f"http://{web}/")
         server.run(frames=warmup)  # subscribers connect, the encoder starts, grids are warm
+        if browser is not None:
+            page0 = browser.ask(PAGE_MARK)
         seq0 = server.seq
         sinks = {s.name: s for s in server.sinks}
         for s in sinks.values():
@@ -266,6 +329,8 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
         t0 = time.perf_counter()
         rendered = server.run(frames=frames)
         wall = time.perf_counter() - t0
+        if browser is not None:
+            page1 = browser.ask(PAGE_MARK)
         seq1 = server.seq
         stats1 = {name: s.stats() for name, s in sinks.items()}
         send_ms = {name: list(s.send_ms) for name, s in sinks.items()}
@@ -273,6 +338,8 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
         while time.monotonic() < guard and not frames_sub.in_window(seq1 - 1, seq1):
             time.sleep(0.01)
     finally:
+        if browser is not None:
+            browser.close()
         for t in threads:
             t.stop.set()
         for t in threads:
@@ -317,8 +384,32 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
             "clip": (status.get("show") or {}).get("clip"),
             "midi": "on" if midi else "off",
         }
+    if setting == "web" and page0 is not None and page1 is not None:
+        web_stats = status.get("sources", {}).get("web", {})
+        out["web"] = {
+            "preview_fps_browser": round((page1[0] - page0[0]) / ((page1[1] - page0[1]) / 1e3), 2),
+            "preview_frames_drawn": page1[0] - page0[0],
+            "preview_encoded": web_stats.get("preview_encoded", 0), "preview_sent": web_stats.get("preview_sent", 0),
+            "preview_dropped": web_stats.get("preview_dropped", 0),
+            "encode_ms_p50": web_stats.get("preview_encode_ms_p50"), "bad": web_stats.get("bad", 0),
+        }
     out["publish_ms_p50"] = round(float(np.median(send_ms["zmq"])), 2) if send_ms.get("zmq") else None
     return out
+
+
+def _page_open(server: Any, url: str) -> _Browser:
+    """Chromium with the page open and its preview drawing; the server renders meanwhile (the preview needs
+    frames), in this thread, as the campaign's window does."""
+    if not Path(CHROMIUM).exists():
+        raise FacerigError(f"web: {CHROMIUM} is missing (apt-get install chromium)")
+    browser = _Browser(url)
+    browser.start()
+    guard = time.monotonic() + 120.0  # a hang guard: Chromium starts in seconds
+    while not browser.ready.is_set() and time.monotonic() < guard:
+        server.run(frames=15)
+    if browser.error is not None or not browser.ready.is_set():
+        raise FacerigError(f"web: the page did not open in Chromium: {browser.error}")
+    return browser
 
 
 def run(head_dir: Path | None = None, frames: int = 300, rounds: int = 3, fps: float = 30.0,
@@ -369,7 +460,7 @@ def table(result: dict[str, Any]) -> str:
         ratio = "-" if s.get("ratio") is None else f"{100 * s['ratio']:.1f}%"
         lines.append(f"{setting:8} {s['fps']:9.2f} {s['fps_rendered']:9.2f} {ratio:>7}")
     for x in result["runs"]:
-        extra = x.get("video") or x.get("jpeg") or x.get("sources") or {}
+        extra = x.get("video") or x.get("jpeg") or x.get("sources") or x.get("web") or {}
         lines.append(f"  round {x['round']} {x['setting']:5} {x['fps']:7.2f} fps  "
                      + " ".join(f"{k}={v}" for k, v in extra.items()))
     return "\n".join(lines)

@@ -510,7 +510,7 @@ def test_msc_go_and_a_pad_drive_the_show_of_a_real_server(jack, tmp_path, synthe
     proc = subprocess.Popen(
         [sys.executable, "-m", "facerig", "serve", "--head", str(synthetic_head), "--config", str(config),
          "--show", str(show), "--midi", "virtual", "--osc", "none", "--zmq-out", pub, "--zmq-in", "none",
-         "--zmq-pull", "none"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+         "--zmq-pull", "none", "--web", "none"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     sub = zmq.Context.instance().socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"frame")
     sub.setsockopt(zmq.LINGER, 0)

@@ -93,7 +93,8 @@ def close_to(values, expected, tol=1e-3) -> bool:
 def serve(show: Path | str, *extra: str) -> tuple[subprocess.Popen, int, str]:
     osc, pub = free_port(), f"tcp://127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "facerig", "serve", "--head", str(demo_head_path()), "--show", str(show),
-           "--osc", f"127.0.0.1:{osc}", "--zmq-out", pub, "--zmq-in", "none", "--zmq-pull", "none", *extra]
+           "--osc", f"127.0.0.1:{osc}", "--zmq-out", pub, "--zmq-in", "none", "--zmq-pull", "none", "--web", "none",
+           *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), osc, pub
 
 
@@ -171,7 +172,8 @@ def test_a_show_toml_with_an_error_stops_the_start_with_one_line(tmp_path):
     folder.mkdir()
     (folder / "show.toml").write_text("[presets.smile]\nmouth = [1, 2, 3]\n")
     res = subprocess.run([sys.executable, "-m", "facerig", "serve", "--show", str(folder), "--frames", "1",
-                          "--osc", "none", "--zmq-out", "none", "--zmq-in", "none", "--zmq-pull", "none"],
+                          "--osc", "none", "--zmq-out", "none", "--zmq-in", "none", "--zmq-pull", "none",
+                          "--web", "none"],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode != 0
     lines = [line for line in res.stderr.splitlines() if line.strip()]
