@@ -32,6 +32,7 @@ from typing import Any, ClassVar
 from facerig import ControlEvent, Controller, ControllerContext, FacerigError
 from facerig.control.mixer import check_source_name
 from facerig.control.source import ShowError, parse_host_port
+from facerig.control.state import HEAD
 from facerig.wire import control as wire_control
 from facerig.wire import osc as wire
 
@@ -124,6 +125,8 @@ class OSCRouter:
         name = parts[2]
         if len(parts) == 3 and name in self._globals:
             return self._globals[name](args)
+        if len(parts) == 4 and name == HEAD and parts[3] == "ypr":
+            return self._head_ypr(args)
         dims = self._region_dims()
         if len(parts) == 4 and name in SHOW_FAMILIES and name not in dims:
             return _show_route(name, parts[3], args, address)
@@ -139,6 +142,16 @@ class OSCRouter:
             raise RouteError("wrong_arg_count", f"/{PREFIX}/{region}: got {len(args)} arguments")
         try:
             return SetAxes(wire_control.region_axes(region, args, dims, spec.first_axis))
+        except wire_control.ControlDecodeError as e:
+            raise RouteError(e.reason, e.detail) from None
+
+    @staticmethod
+    def _head_ypr(args: tuple[Any, ...]) -> SetAxes:
+        """``/facerig/head/ypr f f f``: yaw, pitch, roll in degrees (clamped by the control state)."""
+        if len(args) != 3:
+            raise RouteError("wrong_arg_count", f"/{PREFIX}/head/ypr takes 3 arguments, got {len(args)}")
+        try:
+            return SetAxes(tuple((HEAD, i, wire_control.check_number(v, f"head/ypr[{i}]")) for i, v in enumerate(args)))
         except wire_control.ControlDecodeError as e:
             raise RouteError(e.reason, e.detail) from None
 

@@ -20,8 +20,9 @@ from facerig.errors import ConfigError
 HEAD_FILE = "head.toml"
 HEAD_FORMAT_VERSION = 1
 _REGION_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
-# Region names that would collide with the fixed OSC addresses of SPEC §5.
-_RESERVED = {"preset", "clip", "record", "cue", "smoothing", "source", "ping", "pong", "status"}
+# Region names that would collide with the fixed OSC addresses of SPEC §5 (``head``: /facerig/head/ypr,
+# and the head pose's place in the control state).
+_RESERVED = {"preset", "clip", "record", "cue", "smoothing", "source", "ping", "pong", "status", "head"}
 
 
 @dataclass(frozen=True)

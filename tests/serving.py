@@ -16,13 +16,15 @@ from waiting import HANG_GUARD_S
 
 
 def start_server(head: Path | str, *extra: str, env: dict[str, str] | None = None, cwd: Path | None = None,
-                 zmq_in: str = "none", zmq_pull: str = "none", web: str = "none") -> tuple[subprocess.Popen, int, str]:
+                 zmq_in: str = "none", zmq_pull: str = "none", web: str = "none",
+                 vmc: str = "none") -> tuple[subprocess.Popen, int, str]:
     """``facerig serve --head HEAD`` with OSC and the frame stream on free ports -> (process, OSC port,
     PUB endpoint).  The web page is off unless ``web`` names an address (its default port 8000 would collide
-    between tests).  ``extra`` flags come last, so they can override these."""
+    between tests), and VMC in too unless ``vmc`` does (its default port 39539 likewise).  ``extra`` flags
+    come last, so they can override these."""
     osc, pub = free_port(), f"tcp://127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "facerig", "serve", "--head", str(head), "--osc", f"127.0.0.1:{osc}",
-           "--zmq-out", pub, "--zmq-in", zmq_in, "--zmq-pull", zmq_pull, "--web", web, *extra]
+           "--zmq-out", pub, "--zmq-in", zmq_in, "--zmq-pull", zmq_pull, "--web", web, "--vmc", vmc, *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=cwd)
     return proc, osc, pub
 

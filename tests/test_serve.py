@@ -171,7 +171,8 @@ def test_sigterm_during_a_grid_build_cancels_it_and_exits_cleanly(tmp_path):
 def test_bad_flags_are_one_line_errors(tmp_path):
     env = dict(os.environ)
     for args, needle in [
-        (["serve", "--vmc", "127.0.0.1:39539"], "not built in this version"),
+        (["serve", "--vmc", "127.0.0.1:39541", "--vmc-out", "localhost:39541"], "facerig's own VMC input"),
+        (["serve", "--livelink-out", "nowhere"], "expected HOST:PORT"),
         (["serve", "--size", "big"], "expected WIDTHxHEIGHT"),
         (["serve", "--head", str(tmp_path)], "head.toml: no such file"),
         (["serve", "--frames", "-1"], "positive integer"),

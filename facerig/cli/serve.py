@@ -16,7 +16,10 @@ log = logging.getLogger("facerig")
 #: Endpoint flags (SPEC §1): each overrides the config's ``[endpoints]`` key of the same name.
 ENDPOINT_FLAGS = {
     "osc": "OSC in over UDP and TCP, HOST:PORT (default 127.0.0.1:9000)",
-    "vmc": "VMC / ARKit blendshapes in, HOST:PORT (not built in this version: only 'none')",
+    "vmc": "VMC in (OSC over UDP: ARKit blendshapes in any spelling, VRM presets, the head bone), HOST:PORT "
+           "(default 127.0.0.1:39539)",
+    "livelink": "Live Link Face in (the iPhone app's UDP packets), HOST:PORT (default none; the app sends to 11111, "
+                "Unreal's own port: --livelink 0.0.0.0:11111 where Unreal is not on this host)",
     "zmq_in": "ZeroMQ control SUB endpoint (default tcp://127.0.0.1:5557)",
     "zmq_pull": "ZeroMQ control PULL endpoint (default tcp://127.0.0.1:5558)",
     "zmq_out": "ZeroMQ PUB endpoint for frames and meshes (default tcp://127.0.0.1:5556)",
@@ -25,6 +28,10 @@ ENDPOINT_FLAGS = {
                  "(default none)",
     "web": "the control page (manifolds, preview, show buttons, MIDI learn) and GET /status, HOST:PORT (default "
            "127.0.0.1:8000; bound beyond loopback, every request needs the token printed in the log)",
+    "vmc_out": "VMC out to a marionette (the latents as ARKit blendshapes, the head bone), HOST:PORT (default "
+               "none; never facerig's own --vmc address)",
+    "livelink_out": "Live Link Face packets out (Unreal's Live Link takes facerig as a face), HOST:PORT (default "
+                    "none; Unreal listens on 11111)",
     "midi": "MIDI in: all (every input port, also ones plugged in later; the default), a port NAME, or virtual "
             "(a port called facerig that other programs send to); mapping in configs/midi.toml",
 }
@@ -69,6 +76,13 @@ def serve_config(args: argparse.Namespace):
         from facerig.sinks.video import parse_target
 
         parse_target(endpoints.video_out)
+    if endpoints.vmc_out != "none" or endpoints.livelink_out != "none":  # the same, for the avatar bus
+        from facerig.sinks.avatar import check_vmc_out, parse_udp_target
+
+        if endpoints.livelink_out != "none":
+            parse_udp_target(endpoints.livelink_out, "--livelink-out")
+        if endpoints.vmc_out != "none":
+            check_vmc_out(endpoints.vmc_out, endpoints.vmc)
     changes = {"endpoints": endpoints}
     if args.fps is not None:
         changes["fps"] = args.fps

@@ -5,6 +5,14 @@ Controllers turn their messages into :class:`ControlEvent` values and hand them 
 (by default the newest value wins per axis).  The loop calls :meth:`ControlState.snapshot`
 once per frame, which advances a per-axis One Euro filter (the smoothing of SPEC §5) and returns an
 immutable :class:`ControlSnapshot`.  All locking lives here, so controllers stay lock-free.
+
+Besides the regions' latents the state holds the head pose (``/facerig/head/ypr``, VMC's head bone, Live
+Link's head rotation): the pseudo-region :data:`HEAD` with three axes, yaw, pitch and roll in degrees,
+clamped to :data:`HEAD_BOUNDS_DEG`.  It goes through the same mixer and the same One Euro filter as the
+latents, on degrees / :data:`HEAD_UNIT_DEG` so that the filter's ``beta`` and ``snap`` mean for a head
+turn what they mean for a latent (a 45 degree turn is 4.5 units, a latent's range -4..+4); source gains
+and offsets do not apply to it.  It is never a region: not in ``region_dims`` nor in ``latents``, but in
+the snapshot's ``head``.
 """
 
 from __future__ import annotations
@@ -20,6 +28,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from facerig.control.mixer import Mixer, MixerConfig
+
+#: The head pose's pseudo-region name in control events (a head may not name a region so).
+HEAD = "head"
+#: Bounds of yaw, pitch and roll in degrees: what a face filmed from the front can turn and stay a face.
+HEAD_BOUNDS_DEG = ((-45.0, 45.0), (-30.0, 30.0), (-30.0, 30.0))
+HEAD_UNIT_DEG = 10.0  # the head pose is filtered in units of this many degrees
 
 
 @dataclass(frozen=True)
@@ -50,6 +64,7 @@ class ControlSnapshot:
     control_seq: int  # newest applied event's own seq, else the count of applied events
     control_t: float  # its own t, else when it was received (Unix seconds)
     applied: int  # events applied so far
+    head: tuple[float, float, float] = (0.0, 0.0, 0.0)  # yaw, pitch, roll in degrees, clamped and smoothed
 
 
 @dataclass(frozen=True)
@@ -117,7 +132,11 @@ class ControlState:
     ) -> None:
         self._lock = threading.Lock()
         self._clock = clock
+        if HEAD in bounds:
+            raise ValueError(f"{HEAD!r} is the head pose, not a region name")
         self._bounds = {k: np.asarray(v, dtype=np.float64).reshape(-1, 2) for k, v in bounds.items()}
+        self._regions = list(self._bounds)
+        self._bounds[HEAD] = np.array(HEAD_BOUNDS_DEG) / HEAD_UNIT_DEG
         self._smoothing = smoothing or SmoothingConfig()
         self._time_constant = self._smoothing.time_constant
         self._targets = {k: np.clip(0.0, b[:, 0], b[:, 1]) for k, b in self._bounds.items()}
@@ -133,8 +152,8 @@ class ControlState:
 
     @property
     def region_dims(self) -> dict[str, int]:
-        """Latent size per region: what controllers need to validate addresses."""
-        return {k: len(b) for k, b in self._bounds.items()}
+        """Latent size per region: what controllers need to validate addresses (the head pose is not one)."""
+        return {k: len(self._bounds[k]) for k in self._regions}
 
     @property
     def time_constant(self) -> float:
@@ -177,7 +196,9 @@ class ControlState:
         mixer.note(event.source, now)
         for region, axis, value in event.axes:
             b = self._bounds[region]
-            clamped = min(max(mixer.scale(event.source, float(value)), b[axis, 0]), b[axis, 1])
+            # The head pose arrives in degrees and is kept in HEAD_UNIT_DEG units; gains are for latents.
+            v = float(value) / HEAD_UNIT_DEG if region == HEAD else mixer.scale(event.source, float(value))
+            clamped = min(max(v, b[axis, 0]), b[axis, 1])
             mixer.write(event.source, region, axis, clamped, self._targets, now)
         if event.playback:
             return
@@ -198,5 +219,7 @@ class ControlState:
                 k: tuple(float(v) for v in f.step(self._targets[k], dt, self._time_constant))
                 for k, f in self._filters.items()
             }
-            targets = {k: tuple(float(v) for v in t) for k, t in self._targets.items()}
-            return ControlSnapshot(latents, targets, self._control_seq, self._control_t, self._applied)
+            head = latents.pop(HEAD)
+            targets = {k: tuple(float(v) for v in self._targets[k]) for k in self._regions}
+            return ControlSnapshot(latents, targets, self._control_seq, self._control_t, self._applied,
+                                   head=tuple(v * HEAD_UNIT_DEG for v in head))

@@ -31,7 +31,7 @@ def render_poses(head_dir: Path, size: int = 384) -> list[np.ndarray]:
     from facerig.runtime.config import EndpointsConfig, ServeConfig
     from facerig.runtime.server import Server
 
-    off = EndpointsConfig(osc="none", zmq_in="none", zmq_pull="none", zmq_out="none", web="none")
+    off = EndpointsConfig(osc="none", zmq_in="none", zmq_pull="none", zmq_out="none", web="none", vmc="none")
     cfg = ServeConfig(endpoints=off, width=size, height=size, smoothing=SmoothingConfig(time_constant=0),
                       decode=DecodeOptions(cache="none"), show="none")
     server = Server(cfg, load_head(head_dir), Registry())

@@ -3,6 +3,11 @@
 It knows the mesh, the texture and the camera, nothing about regions or latents.  The projection is
 flipped vertically so the framebuffer's first row is the image's top row: ``read`` then returns pixels
 in stream order without a flip copy.
+
+The head pose (yaw, pitch, roll) is a model matrix: a rotation about the head's centre
+(:func:`head_pivot`), applied in the vertex shader, so the vertices handed to ``draw`` (and the mesh
+stream) stay in the head's own frame.  The light stays fixed to the camera, so a turned head is shaded
+as a real one is.
 """
 
 from __future__ import annotations
@@ -17,8 +22,11 @@ from facerig.geom.mesh import vertex_normals
 from facerig.geom.projection import look_at, perspective
 from facerig.head import CameraSpec
 from facerig.render.gl import create_context, renderer_name
+from facerig.wire.pose import head_rotation
 
 T = TypeVar("T")
+
+PIVOT_DEPTH_SHARE = 0.7  # the pivot sits this share of the mesh's width behind its front-most point
 
 VERTEX_SHADER = """
 #version 330
@@ -56,6 +64,27 @@ void main() {
     f_color = vec4(c, 1.0);
 }
 """
+
+
+def head_pivot(vertices: np.ndarray) -> np.ndarray:
+    """The head's centre of rotation, in mesh units: the middle of the mesh's bounding box across (x)
+    and up (y), and behind its front-most point (z towards the camera) by ``PIVOT_DEPTH_SHARE`` of its
+    width, or at its back when the mesh is shallower (a face mask: about where the neck's axis is for a
+    face filmed from the front; a whole head: near the middle of the skull)."""
+    v = np.asarray(vertices, np.float64)
+    lo, hi = v.min(0), v.max(0)
+    depth = min(hi[2] - lo[2], PIVOT_DEPTH_SHARE * (hi[0] - lo[0]))
+    return np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] - depth])
+
+
+def pose_matrix(ypr_deg: tuple[float, float, float], pivot: np.ndarray) -> np.ndarray:
+    """4x4 model matrix: the head's rotation (:func:`facerig.wire.pose.head_rotation`: yaw + turns the face
+    towards the image's right, pitch + up, roll + the top towards the image's right) about ``pivot``."""
+    m = np.eye(4)
+    rot = head_rotation(*ypr_deg)
+    m[:3, :3] = rot
+    m[:3, 3] = pivot - rot @ pivot
+    return m
 
 
 def _current(method: Callable[..., T]) -> Callable[..., T]:
@@ -115,6 +144,7 @@ class Renderer:
         )
         self._pixels = np.empty((self.height, self.width, 3), np.uint8)
         self.texture = None
+        self._model = np.eye(4)
         self.set_camera(camera)
         self.program["light_dir"].value = (0.25, 0.45, 1.0)
         self.program["ambient"].value = 0.55
@@ -125,12 +155,16 @@ class Renderer:
 
     @_current
     def set_camera(self, camera: CameraSpec) -> None:
-        view = look_at(np.array(camera.position, float), np.array(camera.target, float), np.array(camera.up, float))
-        proj = perspective(camera.fov_y_deg, self.width / self.height, camera.near, camera.far)
+        self._view = look_at(np.array(camera.position, float), np.array(camera.target, float),
+                             np.array(camera.up, float))
         flip = np.diag([1.0, -1.0, 1.0, 1.0])  # first framebuffer row = top of the image
-        mvp = flip @ proj @ view
-        self.program["mvp"].write(mvp.T.astype("f4").tobytes())
-        self.program["model_view"].write(view.T.astype("f4").tobytes())
+        self._proj = flip @ perspective(camera.fov_y_deg, self.width / self.height, camera.near, camera.far)
+        self._write_matrices()
+
+    def _write_matrices(self) -> None:
+        model_view = self._view @ self._model
+        self.program["mvp"].write((self._proj @ model_view).T.astype("f4").tobytes())
+        self.program["model_view"].write(model_view.T.astype("f4").tobytes())
 
     @_current
     def set_texture(self, texture: np.ndarray) -> None:
@@ -166,10 +200,16 @@ class Renderer:
         self.texture.build_mipmaps()
 
     @_current
-    def draw(self, vertices: np.ndarray) -> None:
-        """Draw ``vertices`` (V, 3) with the current texture into the framebuffer (no readback yet)."""
+    def draw(self, vertices: np.ndarray, model: np.ndarray | None = None) -> None:
+        """Draw ``vertices`` (V, 3) with the current texture into the framebuffer (no readback yet).
+
+        ``model`` (4x4, e.g. :func:`pose_matrix`) places the mesh; None keeps the last one (identity at first).
+        """
         if self.texture is None:
             raise RuntimeError("set_texture() must be called before render()")
+        if model is not None and not np.array_equal(model, self._model):
+            self._model = np.array(model, np.float64)
+            self._write_matrices()
         v = np.asarray(vertices, dtype=np.float32)
         interleaved = np.concatenate([v, vertex_normals(v, self.triangles, np.float32)], axis=1)
         self.vbo.write(np.ascontiguousarray(interleaved, dtype=np.float32).tobytes())

@@ -347,7 +347,8 @@ def run_pipeline(head_dir: Path, kind: str, frames: int, warmup: int, device: st
     pull, pub = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     full = kind == "full"
     cfg = ServeConfig(
-        fps=1000.0, endpoints=EndpointsConfig(osc="none", zmq_in="none", zmq_pull=pull, zmq_out=pub, web="none"),
+        fps=1000.0, endpoints=EndpointsConfig(osc="none", zmq_in="none", zmq_pull=pull, zmq_out=pub, web="none",
+                                                vmc="none"),
         smoothing=SmoothingConfig(time_constant=0.0), status_interval_s=3600.0,
         render=RenderOptions(gl_threads=options.get("gl_threads", 0)),
         blend=BlendOptions(poisson_solver="dst" if full else "exact"),

@@ -20,11 +20,14 @@ from facerig.registry import CONTROLLERS, SINKS
 #: yet have no plugin; a value other than "none" for them is refused with one line.
 ENDPOINTS: dict[str, tuple[str, str | None]] = {
     "osc": (CONTROLLERS, "osc"),
-    "vmc": (CONTROLLERS, None),
+    "vmc": (CONTROLLERS, "vmc"),
+    "livelink": (CONTROLLERS, "livelink"),
     "zmq_in": (CONTROLLERS, "zmq_sub"),
     "zmq_pull": (CONTROLLERS, "zmq_pull"),
     "zmq_out": (SINKS, "zmq"),
     "video_out": (SINKS, "video"),
+    "vmc_out": (SINKS, "vmc_out"),
+    "livelink_out": (SINKS, "livelink_out"),
     "web": (CONTROLLERS, "web"),
     "midi": (CONTROLLERS, "midi"),
 }
@@ -32,16 +35,19 @@ ENDPOINTS: dict[str, tuple[str, str | None]] = {
 
 @dataclass(frozen=True)
 class EndpointsConfig:
-    """SPEC §4 defaults; "none" disables one.  VMC arrives with a later version."""
+    """SPEC §4 defaults; "none" disables one."""
 
     osc: str = "127.0.0.1:9000"
-    vmc: str = "none"
+    vmc: str = "127.0.0.1:39539"  # VMC in (OSC over UDP); when this default port is taken, a warning, not an error
+    livelink: str = "none"  # Live Link Face in (the iPhone app sends to 11111, Unreal's own port: off by default)
     zmq_in: str = "tcp://127.0.0.1:5557"
     zmq_pull: str = "tcp://127.0.0.1:5558"
     zmq_out: str = "tcp://127.0.0.1:5556"
     web: str = "127.0.0.1:8000"  # the control page, its preview and GET /status (http://HOST:PORT/)
     midi: str = "all"  # every input port (hot-plugged too), a port NAME, "virtual" (a port called facerig)
     video_out: str = "none"  # H.264: udp://HOST:PORT (MPEG-TS) or a .ts/.mp4/.mkv file
+    vmc_out: str = "none"  # VMC out to a marionette, HOST:PORT (never facerig's own VMC input)
+    livelink_out: str = "none"  # Live Link Face packets out, HOST:PORT (Unreal listens on 11111)
 
 
 @dataclass(frozen=True)
@@ -118,6 +124,8 @@ class SinkOptions:
     video_keyint_s: float = 1.0  # --video-out: at most this long between keyframes (a joining receiver waits)
     video_preset: str = "ultrafast"  # --video-out: x264 preset (slower presets cost render-loop cores)
     video_threads: int = 1  # --video-out: x264 threads (0 = x264's choice; the render loop shares the cores)
+    arkit_spelling: str = "lowerCamel"  # --vmc-out blendshape names: "lowerCamel" | "UpperCamel" | "raw" (eyeBlink_L)
+    livelink_subject: str = "facerig"  # --livelink-out: the subject name Unreal lists
 
     def validate(self) -> None:
         from facerig.sinks.video import X264_PRESETS
@@ -138,6 +146,10 @@ class SinkOptions:
             raise ValueError(f"video_preset: must be one of {', '.join(X264_PRESETS)}")
         if self.video_threads < 0:
             raise ValueError("video_threads: must be >= 0")
+        if self.arkit_spelling not in ("lowerCamel", "UpperCamel", "raw"):
+            raise ValueError("arkit_spelling: must be lowerCamel, UpperCamel or raw")
+        if not self.livelink_subject or len(self.livelink_subject.encode()) > 255:
+            raise ValueError("livelink_subject: must be 1 to 255 bytes")
 
 
 @dataclass(frozen=True)

@@ -35,12 +35,15 @@ from facerig.compose.pipeline import (
 from facerig.control.midimap import LearnHub
 from facerig.control.source import Controller, ControllerContext
 from facerig.control.state import ControlSnapshot, ControlState
+from facerig.errors import FacerigError
 from facerig.head import Head
 from facerig.registry import CONTROLLERS, SINKS, Registry, load_region_models
-from facerig.runtime.config import ENDPOINTS, ServeConfig
+from facerig.render.renderer import head_pivot, pose_matrix
+from facerig.runtime.config import ENDPOINTS, EndpointsConfig, ServeConfig
 from facerig.runtime.view import ServerView
 from facerig.show.show import Show
 from facerig.sinks.base import Frame, Sink, Topology
+from facerig.wire.arkit_map import mapping_for_head
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +76,9 @@ class Server:
         self.registry = registry
         self.models = load_region_models(head, registry)
         bounds = {name: m.latent_bounds for name, m in self.models.items()}
+        # ARKit coefficients <-> latents (VMC, Live Link in and out): the head's mapping file or the default.
+        self.arkit = mapping_for_head(head.root, {name: m.latent_dim for name, m in self.models.items()})
+        self.pivot = head_pivot(head.vertices)  # the head pose rotates about this point
         self.control = ControlState(bounds, config.smoothing, mixer=config.mixer)
         self.compositor = Compositor.for_head(head, config.blend)
         self.preparer = Preparer(self.compositor, {n: ExactSource(m, self.compositor, n) for n, m in self.models.items()})
@@ -96,6 +102,7 @@ class Server:
         self._next_log: float | None = None
         self._status_lock = threading.Lock()
         self._status: dict[str, Any] = {}
+        self.head_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the newest frame's
 
     # -- set-up -----------------------------------------------------------------------------------
     def start(self, wait_for_grids: bool = False) -> None:
@@ -118,7 +125,7 @@ class Server:
             self._start_grids(wait_for_grids)
             topology = Topology(self.head.triangles, self.head.uvs)
             # Every [sinks] key (each sink reads its own) and the frame rate, which an encoder needs.
-            sink_opts = {**dataclasses.asdict(cfg.sinks), "fps": cfg.fps}
+            sink_opts = {**dataclasses.asdict(cfg.sinks), "fps": cfg.fps, "vmc_in": cfg.endpoints.vmc}
             target = self.control if self.show is None else self.show.tap(self.control)
             context = ControllerContext(target, self.status, show=self.show, view=self.view, learn=self.learn)
             if self.show is not None:
@@ -129,18 +136,29 @@ class Server:
                     continue
                 cls = self.registry.get(group, plugin)
                 if group == SINKS:
-                    self._start_sink(cls(value, topology, cfg.sinks.queue_size, sink_opts))
+                    self._start_sink(cls(value, topology, cfg.sinks.queue_size, self._arkit_opts(cls, sink_opts)))
+                elif key == "vmc" and value == EndpointsConfig.vmc:
+                    try:  # on by default (SPEC §4): another VMC receiver holding the port is not fatal
+                        self._start_controller(cls(value, context, self._arkit_opts(cls, {})))
+                    except FacerigError as exc:
+                        log.warning("%s; VMC in stays off (its default port is taken: another VMC receiver?)", exc)
                 else:
-                    opts = self._controller_options(key)
+                    opts = self._arkit_opts(cls, self._controller_options(key))
                     self._start_controller(cls(value, context, opts))
             for inst in cfg.controllers:
-                self._start_controller(self.registry.get(CONTROLLERS, inst.plugin)(inst.endpoint, context, inst.options))
+                cls = self.registry.get(CONTROLLERS, inst.plugin)
+                self._start_controller(cls(inst.endpoint, context, self._arkit_opts(cls, inst.options)))
             for inst in cfg.outputs:
                 cls = self.registry.get(SINKS, inst.plugin)
-                self._start_sink(cls(inst.endpoint, topology, cfg.sinks.queue_size, {**sink_opts, **inst.options}))
+                self._start_sink(cls(inst.endpoint, topology, cfg.sinks.queue_size,
+                                     self._arkit_opts(cls, {**sink_opts, **inst.options})))
         except BaseException:
             self.close()
             raise
+
+    def _arkit_opts(self, cls: type, options: dict[str, Any]) -> dict[str, Any]:
+        """``options`` plus the head's ARKit mapping for a plugin that asks for it (VMC, Live Link)."""
+        return {**options, "arkit_mapping": self.arkit} if getattr(cls, "needs_arkit_mapping", False) else options
 
     def _controller_options(self, key: str) -> dict[str, Any]:
         """The serve config's table for a built-in endpoint's controller."""
@@ -242,18 +260,19 @@ class Server:
             r.set_texture_patch(texels, roi[0], roi[1])
         if prepared.texels:
             r.finish_texture()
-        r.draw(prepared.vertices)
+        snap = prepared.snapshot
+        r.draw(prepared.vertices, pose_matrix(snap.head, self.pivot))
         t1 = time.perf_counter()
         # A fresh array per frame: sinks read it from their own threads while the next frame renders.
         pixels = np.empty((self.config.height, self.config.width, 3), np.uint8)
         r.read(out=pixels)
         t2 = time.perf_counter()
-        snap = prepared.snapshot
         now = time.time()
         frame = Frame(
             seq=self.seq, t=now, pixels=pixels, vertices=prepared.vertices,
-            latents=snap.latents, control_seq=snap.control_seq, control_t=snap.control_t,
+            latents=snap.latents, control_seq=snap.control_seq, control_t=snap.control_t, head=snap.head,
         )
+        self.head_pose = snap.head
         if not publish:
             return frame
         self.seq += 1
@@ -422,6 +441,8 @@ class Server:
             "decodes": self.preparer.decodes,
             "smoothing": self.control.time_constant,
             "latents": {k: [float(x) for x in v] for k, v in self.preparer.decoded.items()},
+            "head": [round(float(x), 3) for x in self.head_pose],
+            "arkit_mapping": self.arkit.source,
             "stages_ms_p50": {k: round(float(np.percentile(v, 50)), 2) for k, v in s.stages.items() if v},
             "decode": {n: src.kind for n, src in self.preparer.sources.items()},
             "pipeline_depth": self.config.pipeline_depth,

@@ -40,6 +40,7 @@ class Frame:
     latents: Mapping[str, tuple[float, ...]]
     control_seq: int
     control_t: float
+    head: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the head pose it was rendered with: yaw, pitch, roll (deg)
 
     @property
     def width(self) -> int:

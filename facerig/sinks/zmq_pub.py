@@ -105,10 +105,11 @@ class ZMQPubSink(Sink):
         self._idle()
         args = (frame.seq, frame.t, frame.latents, frame.control_seq, frame.control_t)
         ok = True
-        messages = [stream.encode_frame(frame.pixels, *args), stream.encode_mesh(frame.vertices, *args)]
+        messages = [stream.encode_frame(frame.pixels, *args, head=frame.head),
+                    stream.encode_mesh(frame.vertices, *args, head=frame.head)]
         if self.jpeg_wanted():
             t0 = time.perf_counter()
-            messages.append(stream.encode_jpeg(frame.pixels, *args, quality=self._jpeg_quality))
+            messages.append(stream.encode_jpeg(frame.pixels, *args, quality=self._jpeg_quality, head=frame.head))
             self.jpeg_ms.append((time.perf_counter() - t0) * 1e3)
             self.jpeg_encoded += 1
         else:

@@ -35,6 +35,10 @@ def _header(fields: Mapping[str, Any]) -> bytes:
     return json.dumps({"v": VERSION, **fields}, separators=(",", ":")).encode()
 
 
+def _head(head: Sequence[float] | None) -> dict[str, list[float]]:
+    return {} if head is None else {"head": [round(float(x), 4) for x in head]}
+
+
 def _latents(latents: Mapping[str, Sequence[float]]) -> dict[str, list[float]]:
     return {k: [float(x) for x in v] for k, v in latents.items()}
 
@@ -46,15 +50,18 @@ def encode_frame(
     latents: Mapping[str, Sequence[float]],
     control_seq: int,
     control_t: float,
+    head: Sequence[float] | None = None,
 ) -> list[bytes | memoryview]:
-    """(H, W, 3|4) uint8 pixels, top row first -> multipart ``frame`` message (no copy of the pixels)."""
+    """(H, W, 3|4) uint8 pixels, top row first -> multipart ``frame`` message (no copy of the pixels).
+
+    ``head`` (yaw, pitch, roll in degrees) adds the header field ``"head"``: the pose it was rendered with."""
     if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] not in (3, 4):
         raise WireError(f"frame pixels must be (H, W, 3|4) uint8, got {pixels.dtype} {pixels.shape}")
     h, w, c = pixels.shape
     header = _header({
         "seq": int(seq), "t": float(t), "width": int(w), "height": int(h),
         "format": "rgb8" if c == 3 else "rgba8", "latents": _latents(latents),
-        "control_seq": int(control_seq), "control_t": float(control_t),
+        "control_seq": int(control_seq), "control_t": float(control_t), **_head(head),
     })
     return [FRAME, header, memoryview(np.ascontiguousarray(pixels)).cast("B")]
 
@@ -67,6 +74,7 @@ def encode_jpeg(
     control_seq: int,
     control_t: float,
     quality: int = 85,
+    head: Sequence[float] | None = None,
 ) -> list[bytes]:
     """(H, W, 3|4) uint8 pixels -> multipart ``jpeg`` message (baseline JPEG, 4:2:0; alpha is dropped).
 
@@ -82,6 +90,7 @@ def encode_jpeg(
     header = _header({
         "seq": int(seq), "t": float(t), "width": int(w), "height": int(h), "format": "jpeg",
         "latents": _latents(latents), "control_seq": int(control_seq), "control_t": float(control_t),
+        **_head(head),
     })
     return [JPEG, header, buf.getvalue()]
 
@@ -106,14 +115,17 @@ def encode_mesh(
     latents: Mapping[str, Sequence[float]],
     control_seq: int,
     control_t: float,
+    head: Sequence[float] | None = None,
 ) -> list[bytes | memoryview]:
-    """(V, 3) vertices -> multipart ``mesh`` message, float32 little-endian."""
+    """(V, 3) vertices -> multipart ``mesh`` message, float32 little-endian, in the head's own frame
+    (``head``, the pose, is a header field: a consumer applies it as the renderer does)."""
     v = np.ascontiguousarray(vertices, dtype="<f4")
     if v.ndim != 2 or v.shape[1] != 3:
         raise WireError(f"mesh vertices must be (V, 3), got {v.shape}")
     header = _header({
         "seq": int(seq), "t": float(t), "vertex_count": int(len(v)), "dtype": "float32",
         "latents": _latents(latents), "control_seq": int(control_seq), "control_t": float(control_t),
+        **_head(head),
     })
     return [MESH, header, memoryview(v).cast("B")]
 

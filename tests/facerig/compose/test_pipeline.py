@@ -19,7 +19,7 @@ from waiting import returns, wait_for
 
 pytestmark = pytest.mark.gl
 
-OFF = EndpointsConfig(osc="none", zmq_in="none", zmq_pull="none", zmq_out="none", web="none")
+OFF = EndpointsConfig(osc="none", zmq_in="none", zmq_pull="none", zmq_out="none", web="none", vmc="none")
 
 
 def _server(head_dir, tmp_path, **kw):

@@ -36,7 +36,7 @@ def test_latest_wins_per_axis_and_records_the_holder():
     send(cs, "osc", "mouth", 1.0, 2.0)
     cs.apply(ControlEvent("midi", (("mouth", 1, -3.0),)))
     assert cs.snapshot().latents["mouth"] == (1.0, -3.0)
-    assert cs.mixer_status()["holders"] == {"eyes": None, "mouth": "midi"}
+    assert cs.mixer_status()["holders"] == {"eyes": None, "mouth": "midi", "head": None}  # the head pose is mixed too
 
 
 def test_priority_source_holds_then_hands_back_after_going_quiet():

@@ -12,7 +12,7 @@ from helpers import list_sink
 
 pytestmark = pytest.mark.gl
 
-OFF = EndpointsConfig(osc="none", zmq_in="none", zmq_pull="none", zmq_out="none", web="none")
+OFF = EndpointsConfig(osc="none", zmq_in="none", zmq_pull="none", zmq_out="none", web="none", vmc="none")
 
 
 @pytest.fixture

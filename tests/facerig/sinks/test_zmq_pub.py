@@ -168,7 +168,7 @@ def test_a_jpeg_subscriber_gets_jpeg_frames_with_the_frame_header_and_encoding_s
         msg = stream.decode(sub.recv_multipart(), decode_jpeg=True)
         h = msg.header
         assert msg.topic == stream.JPEG and h["format"] == "jpeg"
-        assert set(h) == {"v", "seq", "t", "width", "height", "format", "latents", "control_seq", "control_t"}
+        assert set(h) == {"v", "seq", "t", "width", "height", "format", "latents", "control_seq", "control_t", "head"}
         assert (h["width"], h["height"]) == (4, 4) and h["latents"] == {"mouth": [0.0, 1.0]}
         assert h["control_seq"] == h["seq"] and msg.pixels.shape == (4, 4, 3) and msg.pixels.max() < 8
         st = sink.stats()

@@ -1,0 +1,406 @@
+"""ARKit coefficients <-> a head's region latents: the mapping file in the head folder and its fit.
+
+Per region two affine maps (SPEC §5c, issue 12 item 3):
+
+- ``to_latents``: latents = ``matrix @ c[inputs] + offset`` (``matrix`` D x len(inputs)), for VMC, Live
+  Link and capture input;
+- ``to_coefficients``: c[outputs] = clip(``matrix @ latents + offset``, 0, 1) (``matrix`` len(outputs) x
+  D), for VMC and Live Link output.  The clip is what lets one affine row per coefficient say "blink
+  below the neutral lid, wide above it".
+
+File: ``HEAD/arkit_mapping.json`` (JSON, no pickles)::
+
+    {"format": "facerig-arkit-mapping", "version": 1,
+     "regions": {"eyes": {"latent_dim": 2,
+                          "to_latents": {"inputs": ["eyeBlinkLeft", ...], "matrix": [[...], [...]],
+                                         "offset": [0.0, 0.5]},
+                          "to_coefficients": {"outputs": ["eyeBlinkLeft", ...], "matrix": [[...], ...],
+                                              "offset": [...]}}},
+     "fit": {...}}
+
+Names may be in any of the three spellings (stored lowerCamel).  A region may have either map or
+both; a coefficient may be an output of one region only.  ``fit`` is free-form provenance
+(:func:`fit_mapping` writes its sample count, ridge and per-axis R^2).
+
+Heads without the file get :func:`default_mapping`: hand-made maps for the built-in ``eyes`` and
+``mouth`` regions (2-D latents), oriented as the demo head's latents are (README, "ARKit mapping").
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from facerig.errors import FacerigError
+from facerig.wire import arkit
+
+FILE_NAME = "arkit_mapping.json"
+FORMAT = "facerig-arkit-mapping"
+VERSION = 1
+
+__all__ = [
+    "FILE_NAME",
+    "ArkitMapping",
+    "RegionMap",
+    "default_mapping",
+    "fit_mapping",
+    "load_mapping",
+    "mapping_for_head",
+    "save_mapping",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class RegionMap:
+    """One region's two affine maps; either may be absent (``None``)."""
+
+    latent_dim: int
+    inputs: tuple[int, ...] = ()  # coefficient indices read by to_latents
+    to_latents: np.ndarray | None = None  # (D, len(inputs))
+    latent_offset: np.ndarray | None = None  # (D,)
+    outputs: tuple[int, ...] = ()  # coefficient indices written by to_coefficients
+    to_coefficients: np.ndarray | None = None  # (len(outputs), D)
+    coefficient_offset: np.ndarray | None = None  # (len(outputs),)
+
+
+class ArkitMapping:
+    """Coefficients (52, canonical order) <-> latents per region, for the regions the mapping covers."""
+
+    def __init__(self, regions: Mapping[str, RegionMap], source: str = "", fit: Mapping[str, Any] | None = None):
+        self.regions = dict(regions)
+        self.source = source  # where it came from, for the log and the status ("default", a path)
+        self.fit = dict(fit or {})
+        seen: dict[int, str] = {}
+        for name, r in self.regions.items():
+            for i in r.outputs:
+                if i in seen:
+                    raise ValueError(f"{arkit.NAMES[i]} is an output of both {seen[i]!r} and {name!r}")
+                seen[i] = name
+
+    @property
+    def input_regions(self) -> list[str]:
+        return [n for n, r in self.regions.items() if r.to_latents is not None]
+
+    def to_latents(self, coefficients: np.ndarray) -> dict[str, np.ndarray]:
+        """(52,) coefficients in 0..1 -> {region: (D,) latents} for every region with a to_latents map."""
+        c = np.clip(np.asarray(coefficients, np.float64).reshape(arkit.COUNT), 0.0, 1.0)
+        return {n: r.to_latents @ c[list(r.inputs)] + r.latent_offset
+                for n, r in self.regions.items() if r.to_latents is not None}
+
+    def to_coefficients(self, latents: Mapping[str, Sequence[float]]) -> np.ndarray:
+        """{region: latents} -> (52,) coefficients in 0..1; those no map writes stay 0."""
+        out = np.zeros(arkit.COUNT)
+        for n, r in self.regions.items():
+            if r.to_coefficients is None or n not in latents:
+                continue
+            z = np.asarray(latents[n], np.float64)
+            if z.shape != (r.latent_dim,):
+                continue
+            out[list(r.outputs)] = np.clip(r.to_coefficients @ z + r.coefficient_offset, 0.0, 1.0)
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        regions: dict[str, Any] = {}
+        for n, r in self.regions.items():
+            entry: dict[str, Any] = {"latent_dim": r.latent_dim}
+            if r.to_latents is not None:
+                entry["to_latents"] = {"inputs": [arkit.NAMES[i] for i in r.inputs],
+                                       "matrix": r.to_latents.tolist(), "offset": r.latent_offset.tolist()}
+            if r.to_coefficients is not None:
+                entry["to_coefficients"] = {"outputs": [arkit.NAMES[i] for i in r.outputs],
+                                            "matrix": r.to_coefficients.tolist(),
+                                            "offset": r.coefficient_offset.tolist()}
+            regions[n] = entry
+        out: dict[str, Any] = {"format": FORMAT, "version": VERSION, "regions": regions}
+        if self.fit:
+            out["fit"] = self.fit
+        return out
+
+
+# -- the hand-made default ------------------------------------------------------------------------------
+# Derived from decoding the demo head (facerig/data/demo_head; python -m facerig.tools.arkit_probe prints
+# the figures): eyes y = openness, the photo's lids at +0.5, shut at -2.2 (the lid texture closes there),
+# widest capture +1.5; x = gaze, + irises to the image's right (the subject's left), extremes +-1.6.
+# Mouth x = smile, y = opening; the relaxed, closed ARKit neutral decodes near (-1.0, -1.8): lips
+# together, corners relaxed (the photo's own smile shows its teeth from y = -1.5 up); widest capture
+# y = +1.9, broadest smile x = +1.6.
+EYES_NEUTRAL = (0.0, 0.5)
+EYES_SHUT_Y, EYES_WIDE_Y, GAZE_X = -2.2, 1.5, 1.6
+MOUTH_NEUTRAL = (-1.0, -1.8)
+MOUTH_OPEN_Y, MOUTH_SMILE_X = 1.9, 1.6
+
+# (coefficient, latent shift at value 1) per axis; two-sided shapes (Left/Right) share the shift.
+_EYES_X = {"eyeLookOutLeft": GAZE_X / 2, "eyeLookInRight": GAZE_X / 2,
+           "eyeLookInLeft": -GAZE_X / 2, "eyeLookOutRight": -GAZE_X / 2}
+_BLINK, _WIDE = EYES_SHUT_Y - EYES_NEUTRAL[1], EYES_WIDE_Y - EYES_NEUTRAL[1]
+_EYES_Y = {"eyeBlinkLeft": _BLINK / 2, "eyeBlinkRight": _BLINK / 2, "eyeWideLeft": _WIDE / 2,
+           "eyeWideRight": _WIDE / 2, "eyeSquintLeft": -0.4, "eyeSquintRight": -0.4}
+_SMILE = MOUTH_SMILE_X - MOUTH_NEUTRAL[0]
+_OPEN = MOUTH_OPEN_Y - MOUTH_NEUTRAL[1]
+_PUCKER = -1.5
+_PRESS = -1.0
+_MOUTH_X = {"mouthSmileLeft": _SMILE / 2, "mouthSmileRight": _SMILE / 2, "mouthStretchLeft": _SMILE / 4,
+            "mouthStretchRight": _SMILE / 4, "mouthPucker": _PUCKER, "mouthFunnel": -1.0,
+            "mouthFrownLeft": -0.5, "mouthFrownRight": -0.5}
+_MOUTH_Y = {"jawOpen": _OPEN, "mouthClose": -_OPEN, "mouthFunnel": 1.2,
+            "mouthPressLeft": _PRESS / 2, "mouthPressRight": _PRESS / 2}
+
+
+def _forward(axes: Sequence[Mapping[str, float]], neutral: Sequence[float]) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
+    names = sorted({n for a in axes for n in a}, key=arkit.NAMES.index)
+    m = np.array([[a.get(n, 0.0) for n in names] for a in axes])
+    return tuple(arkit.NAMES.index(n) for n in names), m, np.array(neutral, np.float64)
+
+
+def _inverse(rows: Sequence[tuple[str, int, float]], neutral: Sequence[float]) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
+    """Rows (coefficient, axis, latent shift at value 1): c = (z[axis] - neutral[axis]) / shift."""
+    m = np.zeros((len(rows), len(neutral)))
+    b = np.zeros(len(rows))
+    for k, (_, axis, shift) in enumerate(rows):
+        m[k, axis] = 1.0 / shift
+        b[k] = -neutral[axis] / shift
+    return tuple(arkit.NAMES.index(n) for n, _, _ in rows), m, b
+
+
+def _default_region(name: str) -> RegionMap | None:
+    if name == "eyes":
+        inputs, fwd, off = _forward((_EYES_X, _EYES_Y), EYES_NEUTRAL)
+        outputs, inv, inv_off = _inverse((
+            ("eyeBlinkLeft", 1, _BLINK), ("eyeLookInLeft", 0, -GAZE_X), ("eyeLookOutLeft", 0, GAZE_X),
+            ("eyeWideLeft", 1, _WIDE), ("eyeBlinkRight", 1, _BLINK), ("eyeLookInRight", 0, GAZE_X),
+            ("eyeLookOutRight", 0, -GAZE_X), ("eyeWideRight", 1, _WIDE)), EYES_NEUTRAL)
+    elif name == "mouth":
+        inputs, fwd, off = _forward((_MOUTH_X, _MOUTH_Y), MOUTH_NEUTRAL)
+        outputs, inv, inv_off = _inverse((
+            ("jawOpen", 1, _OPEN), ("mouthPucker", 0, _PUCKER), ("mouthSmileLeft", 0, _SMILE),
+            ("mouthSmileRight", 0, _SMILE), ("mouthPressLeft", 1, _PRESS), ("mouthPressRight", 1, _PRESS)),
+            MOUTH_NEUTRAL)
+    else:
+        return None
+    return RegionMap(2, inputs, fwd, off, outputs, inv, inv_off)
+
+
+def default_mapping(region_dims: Mapping[str, int]) -> ArkitMapping:
+    """The hand-made maps for the head's ``eyes`` and ``mouth`` regions when their latents are 2-D."""
+    regions = {}
+    for name, dim in region_dims.items():
+        r = _default_region(name) if dim == 2 else None
+        if r is not None:
+            regions[name] = r
+    return ArkitMapping(regions, source="default")
+
+
+# -- the file -------------------------------------------------------------------------------------------
+def _err(path: Path, where: str, what: str) -> FacerigError:
+    return FacerigError(f"{path}: {where}: {what}")
+
+
+def _matrix(path: Path, where: str, value: Any, rows: int, cols: int) -> np.ndarray:
+    try:
+        m = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _err(path, where, "must be a list of lists of numbers") from None
+    if m.shape != (rows, cols):
+        raise _err(path, where, f"must be {rows} x {cols}, got {'x'.join(map(str, m.shape)) or 'a number'}")
+    if not np.isfinite(m).all():
+        raise _err(path, where, "must hold finite numbers")
+    return m
+
+
+def _names(path: Path, where: str, value: Any) -> tuple[int, ...]:
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise _err(path, where, "must be a list of ARKit names")
+    out = []
+    for v in value:
+        i = arkit.index(v)
+        if i is None:
+            raise _err(path, where, f"{v!r} is not an ARKit coefficient name")
+        if i in out:
+            raise _err(path, where, f"{v!r} is listed twice")
+        out.append(i)
+    return tuple(out)
+
+
+def load_mapping(path: str | Path, region_dims: Mapping[str, int] | None = None) -> ArkitMapping:
+    """Read and check a mapping file; errors name the file and the field.  ``region_dims`` (the head's
+    regions and latent sizes) also checks that every region exists with that size."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise FacerigError(f"{path}: cannot read: {e.strerror or e}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise FacerigError(f"{path}: not JSON: {e}") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise _err(path, "format", f"must be {FORMAT!r}")
+    if data.get("version") != VERSION:
+        raise _err(path, "version", f"must be {VERSION}, got {data.get('version')!r}")
+    unknown = sorted(set(data) - {"format", "version", "regions", "fit"})
+    if unknown:
+        raise _err(path, unknown[0], "unknown key")
+    regions_in = data.get("regions")
+    if not isinstance(regions_in, dict) or not regions_in:
+        raise _err(path, "regions", "must be a table of regions")
+    regions: dict[str, RegionMap] = {}
+    for name, entry in regions_in.items():
+        at = f"regions.{name}"
+        if not isinstance(entry, dict):
+            raise _err(path, at, "must be a table")
+        unknown = sorted(set(entry) - {"latent_dim", "to_latents", "to_coefficients"})
+        if unknown:
+            raise _err(path, f"{at}.{unknown[0]}", "unknown key")
+        dim = entry.get("latent_dim")
+        if not isinstance(dim, int) or isinstance(dim, bool) or dim < 1:
+            raise _err(path, f"{at}.latent_dim", "must be a positive integer")
+        if region_dims is not None:
+            if name not in region_dims:
+                raise _err(path, at, f"the head has no region {name!r} (it has {', '.join(region_dims)})")
+            if region_dims[name] != dim:
+                raise _err(path, f"{at}.latent_dim", f"is {dim}, the head's model has {region_dims[name]}")
+        kw: dict[str, Any] = {}
+        fwd = entry.get("to_latents")
+        if fwd is not None:
+            if not isinstance(fwd, dict):
+                raise _err(path, f"{at}.to_latents", "must be a table")
+            inputs = _names(path, f"{at}.to_latents.inputs", fwd.get("inputs"))
+            kw.update(inputs=inputs,
+                      to_latents=_matrix(path, f"{at}.to_latents.matrix", fwd.get("matrix"), dim, len(inputs)),
+                      latent_offset=_matrix(path, f"{at}.to_latents.offset", [fwd.get("offset")], 1, dim)[0])
+        inv = entry.get("to_coefficients")
+        if inv is not None:
+            if not isinstance(inv, dict):
+                raise _err(path, f"{at}.to_coefficients", "must be a table")
+            outputs = _names(path, f"{at}.to_coefficients.outputs", inv.get("outputs"))
+            kw.update(outputs=outputs,
+                      to_coefficients=_matrix(path, f"{at}.to_coefficients.matrix", inv.get("matrix"),
+                                              len(outputs), dim),
+                      coefficient_offset=_matrix(path, f"{at}.to_coefficients.offset", [inv.get("offset")],
+                                                 1, len(outputs))[0])
+        regions[name] = RegionMap(dim, **kw)
+    fit = data.get("fit", {})
+    try:
+        return ArkitMapping(regions, source=str(path), fit=fit if isinstance(fit, dict) else {})
+    except ValueError as e:
+        raise _err(path, "regions", str(e)) from None
+
+
+def save_mapping(mapping: ArkitMapping, path: str | Path) -> Path:
+    """Write the file atomically (a temporary file beside it, then a rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(mapping.to_json(), f, indent=1)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def mapping_for_head(head_root: str | Path, region_dims: Mapping[str, int]) -> ArkitMapping:
+    """The head folder's ``arkit_mapping.json`` when it has one, else :func:`default_mapping`."""
+    path = Path(head_root) / FILE_NAME
+    if path.exists():
+        return load_mapping(path, region_dims)
+    return default_mapping(region_dims)
+
+
+# -- fitting --------------------------------------------------------------------------------------------
+def _ridge(x: np.ndarray, y: np.ndarray, ridge: float) -> tuple[np.ndarray, np.ndarray]:
+    """y ~ x @ w.T + b by ridge regression on centred data (the offset is not penalised)."""
+    mx, my = x.mean(0), y.mean(0)
+    xc, yc = x - mx, y - my
+    w = np.linalg.solve(xc.T @ xc + ridge * len(x) * np.eye(x.shape[1]), xc.T @ yc).T
+    return w, my - w @ mx
+
+
+def _r2(y: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    ss = ((y - y.mean(0)) ** 2).sum(0)
+    return np.where(ss > 0, 1.0 - ((y - pred) ** 2).sum(0) / np.where(ss > 0, ss, 1.0), 0.0)
+
+
+def fit_mapping(coefficients: np.ndarray, latents: Mapping[str, np.ndarray], ridge: float = 1e-3,
+                inputs: Mapping[str, Sequence[str]] | None = None,
+                outputs: Mapping[str, Sequence[str]] | None = None, min_r2: float = 0.1) -> ArkitMapping:
+    """Fit both maps of every region from paired samples: ``coefficients`` (N, 52) in canonical order and
+    ``latents`` {region: (N, D)} of the same N frames (e.g. a head's training frames, where both its
+    tracked landmarks' coefficients and its latents are known).
+
+    ``inputs`` (per region, ARKit names): the coefficients its latents are fitted on; default every
+    coefficient that varies in the samples.  ``outputs``: the coefficients fitted on its latents;
+    default each varying coefficient goes to the region whose latents explain it best (R^2 at least
+    ``min_r2``).  ``ridge`` is relative to the sample count (scale-free for the 0..1 coefficients)."""
+    c = np.asarray(coefficients, np.float64)
+    if c.ndim != 2 or c.shape[1] != arkit.COUNT:
+        raise ValueError(f"coefficients must be (N, {arkit.COUNT}), got {c.shape}")
+    n = len(c)
+    if n < 2:
+        raise ValueError("fitting needs at least 2 samples")
+    if not np.isfinite(c).all():
+        raise ValueError("coefficients hold NaN or infinity")
+    zs = {}
+    for name, z in latents.items():
+        z = np.asarray(z, np.float64)
+        if z.ndim != 2 or len(z) != n or not np.isfinite(z).all():
+            raise ValueError(f"latents[{name!r}] must be finite (N={n}, D), got {z.shape}")
+        zs[name] = z
+    varying = [i for i in range(arkit.COUNT) if c[:, i].std() > 1e-6]
+
+    def idx(spec: Mapping[str, Sequence[str]] | None, name: str, default: Sequence[int]) -> list[int]:
+        if spec is None or name not in spec:
+            return list(default)
+        out = []
+        for s in spec[name]:
+            i = arkit.index(s)
+            if i is None:
+                raise ValueError(f"{s!r} is not an ARKit coefficient name")
+            out.append(i)
+        return out
+
+    # Which region explains each coefficient best (for the default outputs).
+    r2_by_region = {}
+    for name, z in zs.items():
+        w, b = _ridge(z, c[:, varying], ridge) if varying else (None, None)
+        r2_by_region[name] = _r2(c[:, varying], z @ w.T + b) if varying else np.zeros(0)
+    best: dict[str, list[int]] = {name: [] for name in zs}
+    for k, i in enumerate(varying):
+        scores = {name: r2[k] for name, r2 in r2_by_region.items()}
+        if scores:
+            top = max(scores, key=scores.get)
+            if scores[top] >= min_r2:
+                best[top].append(i)
+
+    regions: dict[str, RegionMap] = {}
+    report: dict[str, Any] = {"samples": n, "ridge": ridge, "regions": {}}
+    for name, z in zs.items():
+        ins = idx(inputs, name, varying)
+        outs = idx(outputs, name, best[name])
+        kw: dict[str, Any] = {}
+        rep: dict[str, Any] = {}
+        if ins:
+            w, b = _ridge(c[:, ins], z, ridge)
+            kw.update(inputs=tuple(ins), to_latents=w, latent_offset=b)
+            rep["to_latents_r2"] = [round(float(v), 4) for v in _r2(z, c[:, ins] @ w.T + b)]
+        if outs:
+            w, b = _ridge(z, c[:, outs], ridge)
+            kw.update(outputs=tuple(outs), to_coefficients=w, coefficient_offset=b)
+            pred = np.clip(z @ w.T + b, 0.0, 1.0)
+            rep["to_coefficients_r2"] = {arkit.NAMES[i]: round(float(v), 4)
+                                         for i, v in zip(outs, _r2(c[:, outs], pred), strict=True)}
+        if kw:
+            regions[name] = RegionMap(z.shape[1], **kw)
+            report["regions"][name] = rep
+    if not all(math.isfinite(v) for r in report["regions"].values() for v in r.get("to_latents_r2", [])):
+        raise ValueError("the fit did not converge (non-finite R^2)")
+    return ArkitMapping(regions, source="fit", fit=report)
