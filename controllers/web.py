@@ -195,7 +195,7 @@ class WebController(Controller):
         app.router.add_get("/ws", self._websocket)
         runner = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=1.0)
         await runner.setup()
-        site = web.SockSite(runner, self._sock, shutdown_timeout=1.0)
+        site = web.SockSite(runner, self._sock)
         await site.start()
         states = asyncio.ensure_future(self._state_loop())
         try:
@@ -519,9 +519,9 @@ class WebController(Controller):
                     exc = ws.exception()
                     if exc is not None and "size" in str(exc).lower():
                         self.count_bad("oversize", f"a WebSocket message over {MAX_MESSAGE} bytes")
-                    else:
-                        self.count("disconnects")
                     break
+            if ws.close_code not in (1000, 1001, 1009):  # not a closing handshake: the page vanished mid-stream
+                self.count("disconnects")
         except (ConnectionError, asyncio.CancelledError):
             self.count("disconnects")
         finally:
@@ -549,8 +549,8 @@ class WebController(Controller):
                 if frame is not None:
                     await ws.send_bytes(frame)
                     self.count("preview_sent")
-        except (ConnectionError, RuntimeError):  # closed mid-send (aiohttp raises either)
-            self.count("disconnects")
+        except (ConnectionError, RuntimeError):  # closed mid-send (aiohttp raises either): counted by the reader
+            pass
         except asyncio.CancelledError:
             pass
 
@@ -598,7 +598,7 @@ class WebController(Controller):
             if not self._watching.wait(0.5):
                 continue
             frame = view.wait_frame(last_seq, 0.25)
-            if frame is None or self.stopping.is_set():
+            if frame is None or self.stopping.is_set() or not self._watching.is_set():
                 continue
             now = time.monotonic()
             if now < next_t:  # at most preview_fps: wait out the slot, then take the newest frame
