@@ -31,6 +31,7 @@ def serve(head, *extra: str) -> tuple[subprocess.Popen, int, str]:
     osc, pub = free_port(), f"tcp://127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "facerig", "serve", "--head", str(head), "--osc", f"127.0.0.1:{osc}",
            "--zmq-out", pub, "--zmq-in", "none", "--zmq-pull", "none", "--midi", "none", "--show", "none", "--web", "none",
+           "--vmc", "none",
            "--fps", str(FPS), "--size", f"{W}x{H}", *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), osc, pub
 
