@@ -235,9 +235,10 @@ class Renderer:
         self.resolve.read_into(target, components=3, alignment=1)
         return target
 
-    def render(self, vertices: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    def render(self, vertices: np.ndarray, out: np.ndarray | None = None,
+               model: np.ndarray | None = None) -> np.ndarray:
         """:meth:`draw` then :meth:`read`: ``vertices`` (V, 3) -> (H, W, 3) uint8, top row first."""
-        self.draw(vertices)
+        self.draw(vertices, model)
         return self.read(out)
 
     @_current
