@@ -2,7 +2,7 @@
 off, measured in one run (issues 11, 13 and 14).
 
 ``python -m facerig.tools.fps_campaign [--head DIR] [--frames N] [--rounds R] [--fps F | --unpaced]
-[--settings off,video,jpeg,sources,web] [--json FILE]``
+[--settings off,video,jpeg,sources,web,vmc_out,livelink_out] [--json FILE]``
 
 Each round serves the head once per setting, in turn, through the real server (the one ``facerig serve``
 runs), and measures the same window of frames:
@@ -17,7 +17,13 @@ runs), and measures the same window of frames:
   left out, and said so, where jackd is missing) and a looping clip of the show folder (an eye blink);
 - ``web``: plus the control page (``--web``) open in headless Chromium (Debian's ``/usr/bin/chromium``
   driven by Playwright, on the same machine, so its cores are the server's too), streaming the preview;
-  the page's own count of preview frames drawn gives the preview's fps in the browser.
+  the page's own count of preview frames drawn gives the preview's fps in the browser;
+- ``vmc_out``: plus ``--vmc-out 127.0.0.1:PORT`` (a VMC bundle per frame: the latents as 52 ARKit
+  blendshapes, the head bone), with a receiver draining the datagrams as a marionette's socket;
+- ``livelink_out``: plus ``--livelink-out 127.0.0.1:PORT`` (a Live Link Face packet per frame), likewise.
+
+VMC in is off in every setting (``facerig serve`` has it on by default; it costs nothing while nobody
+sends to it).
 
 A sender moves both regions' latents every 5 ms along a Lissajous path (ZeroMQ PUSH into the server's
 PULL), so every frame decodes and blends, as when a performer drives the face.  ``fps`` is the frames the
@@ -56,7 +62,8 @@ from facerig.tools.jack import private_jack
 
 log = logging.getLogger(__name__)
 
-SETTINGS = ("off", "video", "jpeg", "sources", "web")
+SETTINGS = ("off", "video", "jpeg", "sources", "web", "vmc_out", "livelink_out")
+AVATAR_OUT = ("vmc_out", "livelink_out")
 CHROMIUM = "/usr/bin/chromium"
 SOURCE_PERIOD_S = {"osc": 1 / 60, "zmq_sub": 1 / 60, "midi": 1 / 100}
 BLINK_CLIP = [{"t": round(i / 30, 4), "eyes": [0.0, round(3.0 - 6.0 * abs(math.sin(math.pi * i / 30)), 4)]}
@@ -287,16 +294,18 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
     zmq_in = f"tcp://127.0.0.1:{free_port()}" if sources else "none"
     show_dir = _blink_show(Path(tempfile.mkdtemp(prefix="facerig-campaign-show-"))) if sources else None
     web = f"127.0.0.1:{free_port()}" if setting == "web" else "none"
+    avatar = {key: f"127.0.0.1:{video_port}" if setting == key else "none" for key in AVATAR_OUT}
     cfg = ServeConfig(
         fps=fps, status_interval_s=3600.0, show=str(show_dir) if show_dir else "none",
         endpoints=EndpointsConfig(osc=osc, zmq_in=zmq_in, zmq_pull=pull, zmq_out=pub, web=web,
-                                  midi="virtual" if sources and midi else "none", video_out=video_out),
+                                  midi="virtual" if sources and midi else "none", video_out=video_out,
+                                  vmc="none", **avatar),
         midi=MidiOptions(api="jack") if sources and midi else MidiOptions(),
     )
     head = load_head(head_dir or demo_head_path())
     server = Server(cfg, head, Registry())
     threads: list[Any] = []
-    drain = _UDPDrain(video_port) if setting == "video" else None
+    drain = _UDPDrain(video_port) if setting in ("video", *AVATAR_OUT) else None
     senders: list[_SourceSender] = []
     browser: _Browser | None = None
     page0 = page1 = None
@@ -366,6 +375,16 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
             "mbit_s": round((v1["bytes"] - v0["bytes"]) * 8 / wall / 1e6, 2),
             "encode_mux_send_ms_p50": round(float(np.median(ms)), 2) if ms else None,
             "received_datagrams": drain.datagrams if drain else 0,
+        }
+    if setting in AVATAR_OUT:
+        a0, a1 = stats0[setting], stats1[setting]
+        ms = send_ms[setting]
+        sent = a1["datagrams"] - a0["datagrams"]
+        out[setting] = {
+            "sent": sent, "queue_dropped": a1["queue_dropped"] - a0["queue_dropped"],
+            "refused": a1["refused"] - a0["refused"], "received_datagrams": drain.datagrams if drain else 0,
+            "bytes_per_frame": round((a1["bytes"] - a0["bytes"]) / max(sent, 1)),
+            "map_encode_send_ms_p50": round(float(np.median(ms)), 3) if ms else None,
         }
     if setting == "jpeg":
         j0, j1 = stats0["zmq"]["jpeg"], stats1["zmq"]["jpeg"]
@@ -455,13 +474,13 @@ def _rounds(head_dir: Path | None, frames: int, rounds: int, fps: float, setting
 def table(result: dict[str, Any]) -> str:
     lines = [f"outputs and sources, {result['frames']} frames x {result['rounds']} rounds, fps target "
              f"{result['fps_target']} ({result['machine']['cores']} cores, {result['machine']['gl_renderer']})",
-             f"{'setting':8} {'fps recv':>9} {'rendered':>9} {'vs off':>7}"]
+             f"{'setting':12} {'fps recv':>9} {'rendered':>9} {'vs off':>7}"]
     for setting, s in result["summary"].items():
         ratio = "-" if s.get("ratio") is None else f"{100 * s['ratio']:.1f}%"
-        lines.append(f"{setting:8} {s['fps']:9.2f} {s['fps_rendered']:9.2f} {ratio:>7}")
+        lines.append(f"{setting:12} {s['fps']:9.2f} {s['fps_rendered']:9.2f} {ratio:>7}")
     for x in result["runs"]:
-        extra = x.get("video") or x.get("jpeg") or x.get("sources") or x.get("web") or {}
-        lines.append(f"  round {x['round']} {x['setting']:5} {x['fps']:7.2f} fps  "
+        extra = next((x[k] for k in ("video", "jpeg", "sources", "web", *AVATAR_OUT) if x.get(k)), {})
+        lines.append(f"  round {x['round']} {x['setting']:12} {x['fps']:7.2f} fps  "
                      + " ".join(f"{k}={v}" for k, v in extra.items()))
     return "\n".join(lines)
 

@@ -30,6 +30,10 @@ def test_one_round_of_every_setting_reports_received_frames_and_what_each_output
         assert src["sent"]["midi"] > 0 and src["messages"].get("midi", 0) > 0
     else:
         assert "left out" in res["midi"] and "midi" not in src["sent"]
+    for key in fps_campaign.AVATAR_OUT:  # a VMC bundle / a Live Link packet per frame, all received
+        out = runs[key][key]
+        assert out["sent"] >= 11 and out["received_datagrams"] >= out["sent"] and out["refused"] == 0
+        assert out["bytes_per_frame"] > 300
     assert "jpeg" not in runs["off"] and "video" not in runs["off"] and "sources" not in runs["off"]
     assert res["summary"]["off"]["ratio"] == 1.0
     text = fps_campaign.table(res)
