@@ -142,6 +142,11 @@ class Server:
                         self._start_controller(cls(value, context, self._arkit_opts(cls, {})))
                     except FacerigError as exc:
                         log.warning("%s; VMC in stays off (its default port is taken: another VMC receiver?)", exc)
+                elif key == "web" and value == EndpointsConfig.web:
+                    try:  # on by default (SPEC §4): a port 8000 held by something else leaves the page off, not facerig
+                        self._start_controller(cls(value, context, self._arkit_opts(cls, self._controller_options(key))))
+                    except FacerigError as exc:
+                        log.warning("%s; the web page stays off (its default port is taken)", exc)
                 else:
                     opts = self._arkit_opts(cls, self._controller_options(key))
                     self._start_controller(cls(value, context, opts))
