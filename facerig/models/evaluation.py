@@ -15,6 +15,27 @@ and the reconstruction is compared with the frame:
   ``skimage.metrics.structural_similarity(..., gaussian_weights=True, use_sample_covariance=False,
   data_range=1, channel_axis=-1)``, but it also accepts patches smaller than the 11-texel window.
 
+and two measures of what the paper claims for its VAE (sharper than PCA and the GPLVM; no ghosting when
+interpolating):
+
+- ``sharpness``: per split the ratio of the reconstructions' mean gradient magnitude to the ground
+  truth's.  The gradient is taken on the grey image (Rec. 601 luma, ``0.299 R + 0.587 G + 0.114 B``) with
+  forward differences, ``sqrt(dx^2 + dy^2)`` on the (H-1) x (W-1) texels where both exist; its mean over
+  the texels and over the split's frames, of the reconstructions, divided by the same of the frames.
+  1.0 is as sharp as the truth, below 1 blurred, above 1 noisier.  ``sharpness_score`` is
+  ``|ratio - 1|`` (lower is better);
+- ``interpolation_score``: along closed-to-open paths between real training frames (the
+  ``INTERP_PAIRS`` most closed frames along the patches' first principal component, paired in order with
+  the as many most open ones; see :func:`interpolation_pairs`), both ends are encoded and
+  ``INTERP_POINTS`` points on the straight line between their latents (ends included) decoded; for each
+  intermediate decode (ends excluded) the texture MAE to its nearest training patch; the score is the mean
+  over the intermediates (lower is better).  A cross-fade (PCA) invents patches no frame shows (a half-open
+  mouth with ghosted teeth) and scores worse than a model whose path passes through real expressions; a
+  model that blurs scores badly too, since a blurred patch is near no real one.  For a latent space of more
+  than two axes (PCA-20D) the path is the same straight line between the two codes.
+  ``interpolation`` says which frames were paired (dataset frame indices), the points, and ``ends``: the
+  same distance for the decodes of the two ends, the part of the score that is reconstruction error.
+
 The dataset's patches are stored as 8-bit values; they are compared as ``value / 255``.  A split
 without frames gets ``null`` for each metric.  :func:`evaluate` also reports ``"frames"`` per split.
 
@@ -27,7 +48,9 @@ texture decodes tiled) per head and region, and the closed-to-open interpolation
 training frames at the ends of the region's main axis of variation (the first principal component of
 its patches; the "open" end is the one darker where the patches vary most, i.e. in the eye or mouth
 opening), encoded by each head's model, and the decodes along the straight line between the two
-latents, one head per row.
+latents, one head per row; :func:`figures` also draws, per region, the interpolation behind the score
+(the first pair's decodes and below each its nearest training patch, with the distance; one pair of rows
+per head) and a bar chart of the sharpness ratios of every head and region.
 """
 
 from __future__ import annotations
@@ -51,6 +74,10 @@ _MSE_FLOOR = 10.0 ** (-PSNR_CAP / 10.0)
 SSIM_SIGMA = 1.5
 SSIM_TRUNCATE = 3.5
 _BATCH = 64  # frames reconstructed at once
+LUMA = (0.299, 0.587, 0.114)  # Rec. 601 weights of the grey image the sharpness is measured on
+INTERP_PAIRS = 4  # closed-to-open paths per region for the interpolation score
+INTERP_POINTS = 9  # points on each path, ends included (the score uses the 7 between)
+_NEAREST_CHUNK = 32  # training patches compared at once in the nearest-patch search
 
 # SPEC §6 / the paper's Table 1 (the VAE after 100 epochs): (train, val).
 PAPER_REFERENCE: dict[str, dict[str, tuple[float, float]]] = {
@@ -104,6 +131,57 @@ def geometry_mad(a: np.ndarray, b: np.ndarray, metres_per_unit: float = 1.0) -> 
     return np.abs(a - b).reshape(len(a), -1).mean(1) * float(metres_per_unit)
 
 
+def gradient_magnitude(images: np.ndarray) -> np.ndarray:
+    """Per frame mean gradient magnitude of the grey image of (N, H, W, 3) images in [0, 1] -> (N,).
+
+    Forward differences on Rec. 601 luma; a patch narrower or lower than 2 texels gives 0.
+    """
+    x = np.asarray(images, np.float32)
+    if x.ndim != 4 or x.shape[-1] != 3:
+        raise ValueError(f"images: expected (N, H, W, 3), got {x.shape}")
+    grey = x @ np.float32(LUMA)
+    if grey.shape[1] < 2 or grey.shape[2] < 2:
+        return np.zeros(len(grey))
+    dx = grey[:, :-1, 1:] - grey[:, :-1, :-1]
+    dy = grey[:, 1:, :-1] - grey[:, :-1, :-1]
+    return np.sqrt(dx * dx + dy * dy).reshape(len(grey), -1).mean(1, dtype=np.float64)
+
+
+def sharpness_ratio(reconstructions: np.ndarray, truths: np.ndarray) -> float | None:
+    """Mean gradient magnitude of the reconstructions over that of the truths (1.0: as sharp); None
+    when the truths are flat (no gradient to compare with)."""
+    rec, gt = gradient_magnitude(reconstructions).sum(), gradient_magnitude(truths).sum()
+    return finite_or_none(float(rec / gt)) if gt > 0 else None
+
+
+def nearest_patches(queries: np.ndarray, references_u8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each (M, H, W, 3) query in [0, 1] the index of the nearest (N, H, W, 3) 8-bit reference patch
+    by texture MAE, and that MAE -> ((M,) int, (M,) float).
+
+    Exact (every reference is compared), in chunks so that the references are never all in float.
+    """
+    q = np.asarray(queries, np.float32).reshape(len(queries), -1)
+    refs = np.asarray(references_u8)
+    if len(refs) == 0:
+        raise ValueError("nearest_patches: no reference patches")
+    if refs.shape[1:] != np.shape(queries)[1:]:
+        raise ValueError(f"nearest_patches: queries {np.shape(queries)[1:]} and references {refs.shape[1:]} differ")
+    best = np.full(len(q), np.inf)
+    index = np.zeros(len(q), np.int64)
+    buf = np.empty((min(_NEAREST_CHUNK, len(refs)), q.shape[1]), np.float32)
+    for s in range(0, len(refs), _NEAREST_CHUNK):
+        r = refs[s : s + _NEAREST_CHUNK].reshape(-1, q.shape[1]).astype(np.float32) / np.float32(255.0)
+        b = buf[: len(r)]
+        for m in range(len(q)):
+            np.subtract(r, q[m], out=b)
+            np.abs(b, out=b)
+            d = b.sum(1)  # float32, pairwise summation: ~1e-7 relative
+            j = int(np.argmin(d))
+            if d[j] < best[m]:
+                best[m], index[m] = float(d[j]), s + j
+    return index, best / q.shape[1]
+
+
 def _pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.shape != b.shape or a.ndim != 4:
@@ -122,11 +200,13 @@ def reconstruct(model, patches: np.ndarray, vertices: np.ndarray) -> tuple[np.nd
 
 
 def split_metrics(model, patches_u8: np.ndarray, vertices: np.ndarray, metres_per_unit: float) -> dict[str, Any]:
-    """The four metrics of one split (None each when it has no frames) and its frame count."""
+    """The four metrics and the sharpness ratio of one split (None each when it has no frames) and its
+    frame count."""
     n = len(patches_u8)
     if n == 0:
-        return {"frames": 0, **{m: None for m in METRICS}}
+        return {"frames": 0, **{m: None for m in METRICS}, "sharpness": None}
     sums = dict.fromkeys(METRICS, 0.0)
+    grad_rec = grad_gt = 0.0
     for s in range(0, n, _BATCH):
         gt_p = np.asarray(patches_u8[s : s + _BATCH], np.float32) / 255.0
         gt_v = np.asarray(vertices[s : s + _BATCH], np.float32)
@@ -135,7 +215,54 @@ def split_metrics(model, patches_u8: np.ndarray, vertices: np.ndarray, metres_pe
         sums["texture_mae"] += float(texture_mae(rec_p, gt_p).sum())
         sums["psnr"] += float(psnr(rec_p, gt_p).sum())
         sums["ssim"] += float(ssim(rec_p, gt_p).sum())
-    return {"frames": n, **{m: finite_or_none(sums[m] / n) for m in METRICS}}
+        grad_rec += float(gradient_magnitude(rec_p).sum())
+        grad_gt += float(gradient_magnitude(gt_p).sum())
+    sharp = finite_or_none(grad_rec / grad_gt) if grad_gt > 0 else None
+    return {"frames": n, **{m: finite_or_none(sums[m] / n) for m in METRICS}, "sharpness": sharp}
+
+
+def interpolation_pairs(patches_u8: np.ndarray, pairs: int = INTERP_PAIRS) -> list[tuple[int, int]]:
+    """(closed, open) frame indices: the ``pairs`` most closed frames along the patches' first principal
+    component paired in order with the as many most open ones (the most closed with the most open
+    first); at most half the frames each."""
+    score = _openness(patches_u8)
+    k = max(1, min(int(pairs), len(score) // 2))
+    order = np.argsort(score, kind="stable")
+    return [(int(order[i]), int(order[-1 - i])) for i in range(k)]
+
+
+def interpolation_paths(model, patches_u8: np.ndarray, vertices: np.ndarray, pairs: int = INTERP_PAIRS,
+                        points: int = INTERP_POINTS) -> dict[str, Any]:
+    """Decodes along the straight latent line between each closed/open pair of training frames, with each
+    decode's nearest training patch: ``pairs`` [(closed, open)] indices, ``t`` (points,), ``decoded``
+    (P, points, H, W, 3), ``nearest`` (P, points) indices and ``distance`` (P, points) texture MAEs."""
+    if points < 3:
+        raise ValueError(f"points: at least 3 (two ends and one between), got {points}")
+    ends = interpolation_pairs(patches_u8, pairs)
+    idx = np.array(ends, np.int64).reshape(-1)  # closed0, open0, closed1, open1, ...
+    z, _, _ = reconstruct(model, np.asarray(patches_u8[idx], np.float32) / 255.0, np.asarray(vertices[idx]))
+    z = z.reshape(len(ends), 2, -1).astype(np.float64)
+    t = np.linspace(0.0, 1.0, points)
+    line = (1.0 - t)[None, :, None] * z[:, :1] + t[None, :, None] * z[:, 1:]  # (P, points, D)
+    dec, _ = model.decode_batch(line.reshape(-1, z.shape[-1]).astype(np.float32))
+    dec = np.asarray(dec, np.float32)
+    nearest, distance = nearest_patches(dec, patches_u8)
+    shape = (len(ends), points)
+    return {"pairs": ends, "t": t, "decoded": dec.reshape(*shape, *dec.shape[1:]),
+            "nearest": nearest.reshape(shape), "distance": distance.reshape(shape)}
+
+
+def interpolation_score(model, patches_u8: np.ndarray, vertices: np.ndarray, pairs: int = INTERP_PAIRS,
+                        points: int = INTERP_POINTS) -> dict[str, Any]:
+    """``{"score", "ends", "pairs", "points"}``: the mean distance of the intermediate decodes to their
+    nearest training patch, the same of the ends' decodes, and the paths' frame pairs (indices into
+    ``patches_u8``); None scores with fewer than two frames."""
+    if len(patches_u8) < 2:
+        return {"score": None, "ends": None, "pairs": [], "points": int(points)}
+    paths = interpolation_paths(model, patches_u8, vertices, pairs, points)
+    d = paths["distance"]
+    return {"score": finite_or_none(float(d[:, 1:-1].mean())), "ends": finite_or_none(float(d[:, [0, -1]].mean())),
+            "pairs": [list(p) for p in paths["pairs"]], "points": int(points)}
 
 
 # -- head / dataset ------------------------------------------------------------------------------------
@@ -187,7 +314,9 @@ def check_dataset(head, dataset_dir: str | Path, allow_other_head: bool = False)
 
 def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow_other_head: bool = False
              ) -> dict[str, dict[str, Any]]:
-    """SPEC §1 ``facerig eval --json``: ``{REGION: {"model", "geometry_mad": {"train", "val"}, ...}}``."""
+    """SPEC §1 ``facerig eval --json``: ``{REGION: {"model", "geometry_mad": {"train", "val"}, ...}}``, with
+    ``frames``, ``mean_patch_mae``, ``sharpness`` and ``sharpness_score`` per split, ``interpolation_score``
+    and ``interpolation`` (see the module's docstring) beside."""
     from facerig.capture.dataset import load_region_frames
 
     head, models = _load(head_dir, registry)
@@ -198,16 +327,18 @@ def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow
         model = models[spec.name]
         per_split = {}
         split_patches: dict[str, np.ndarray] = {}
+        split_vertices: dict[str, np.ndarray] = {}
+        split_frames: dict[str, np.ndarray] = {}
         for split in SPLITS:
+            patches, verts = np.zeros((0, 1, 1, 3), np.uint8), np.zeros((0, 1, 3), np.float32)
+            frame_ids = np.zeros(0, np.int64)
             if split in splits_present:
                 try:
                     data = load_region_frames(Path(dataset_dir), spec.name, split)
-                    patches, verts = data["patches"], data["vertices"]
+                    patches, verts, frame_ids = data["patches"], data["vertices"], data["frame"]
                 except FacerigError:  # no frame of this split has region data
-                    patches, verts = np.zeros((0, 1, 1, 3), np.uint8), np.zeros((0, 1, 3), np.float32)
-            else:
-                patches, verts = np.zeros((0, 1, 1, 3), np.uint8), np.zeros((0, 1, 3), np.float32)
-            split_patches[split] = patches
+                    pass
+            split_patches[split], split_vertices[split], split_frames[split] = patches, verts, frame_ids
             per_split[split] = split_metrics(model, patches, verts, head.spec.metres_per_unit)
             log.info("eval %s (%s) %s: %d frames", spec.name, spec.plugin, split, per_split[split]["frames"])
         entry: dict[str, Any] = {"model": spec.plugin}
@@ -215,6 +346,14 @@ def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow
             entry[m] = {s: per_split[s][m] for s in SPLITS}
         entry["frames"] = {s: per_split[s]["frames"] for s in SPLITS}
         entry["mean_patch_mae"] = mean_patch_mae(split_patches)
+        entry["sharpness"] = {s: per_split[s]["sharpness"] for s in SPLITS}
+        entry["sharpness_score"] = {s: None if entry["sharpness"][s] is None else abs(entry["sharpness"][s] - 1.0)
+                                    for s in SPLITS}
+        interp = interpolation_score(model, split_patches["train"], split_vertices["train"])
+        frame_ids = split_frames["train"]
+        interp["pairs"] = [[int(frame_ids[a]), int(frame_ids[b])] for a, b in interp["pairs"]]
+        entry["interpolation_score"] = interp.pop("score")
+        entry["interpolation"] = interp
         results[spec.name] = entry
     return results
 
@@ -247,11 +386,12 @@ def _fmt(x: float | None, spec: str) -> str:
 
 def format_table(results: dict[str, dict[str, Any]] | Sequence[tuple[str, dict[str, dict[str, Any]]]]) -> str:
     """A markdown table of one head's results, or of several ``(label, results)``, with the paper's
-    VAE values (SPEC §6) beside."""
+    VAE values (SPEC §6) beside.  The interpolation score (of training frames) is on the train row."""
     if isinstance(results, dict):
         results = [("", results)]
     header = ["region", "model", "split", "geometry MAD (m)", "texture MAE", "PSNR (dB)", "SSIM",
-              "mean-patch MAE", "paper VAE geometry (m)", "paper VAE texture"]
+              "mean-patch MAE", "sharpness", "sharpness score", "interpolation score",
+              "paper VAE geometry (m)", "paper VAE texture"]
     rows = []
     for label, res in results:
         for region, entry in res.items():
@@ -264,6 +404,9 @@ def format_table(results: dict[str, dict[str, Any]] | Sequence[tuple[str, dict[s
                              _fmt(entry["texture_mae"][split], ".4f"), _fmt(entry["psnr"][split], ".2f"),
                              _fmt(entry["ssim"][split], ".4f"),
                              _fmt(entry.get("mean_patch_mae", {}).get(split), ".4f"),
+                             _fmt(entry.get("sharpness", {}).get(split), ".3f"),
+                             _fmt(entry.get("sharpness_score", {}).get(split), ".3f"),
+                             _fmt(entry.get("interpolation_score") if split == "train" else None, ".4f"),
                              _fmt(ref_g, ".6f"), _fmt(ref_t, ".4f")])
     widths = [max(len(header[c]), *(len(r[c]) for r in rows)) if rows else len(header[c]) for c in range(len(header))]
 
@@ -313,25 +456,37 @@ def manifold_grid(model, size: int = 9, bound: float = 4.0) -> np.ndarray:
 def closed_open_frames(patches_u8: np.ndarray) -> tuple[int, int]:
     """Indices of the (closed, open) frames: the ends of the patches' first principal component, the
     open one darker where the patches vary most."""
+    score = _openness(patches_u8)
+    return int(np.argmin(score)), int(np.argmax(score))
+
+
+def _openness(patches_u8: np.ndarray) -> np.ndarray:
+    """Per frame its position along the patches' first principal component, signed so that larger is
+    more open (darker where the patches vary most: the eye or mouth opening)."""
     n = len(patches_u8)
     if n < 2:
         raise FacerigError("an interpolation needs at least two training frames")
-    gray = np.asarray(patches_u8, np.float64).mean(-1).reshape(n, -1) / 255.0
+    gray = np.asarray(patches_u8, np.float32).mean(-1).reshape(n, -1) / np.float32(255.0)
     centred = gray - gray.mean(0)
-    vals, vecs = np.linalg.eigh(centred @ centred.T)
+    _, vecs = np.linalg.eigh((centred @ centred.T).astype(np.float64))
     score = vecs[:, -1]
     a, b = int(np.argmin(score)), int(np.argmax(score))
     var = centred.var(0)
     hot = var >= np.quantile(var, 0.9)
     if gray[a, hot].mean() < gray[b, hot].mean():  # a is darker in the opening: a is open
-        a, b = b, a
-    return a, b
+        score = -score
+    return score
 
 
 def figures(heads: Sequence[str | Path], dataset: str | Path, out_dir: str | Path, registry=None,
-            grid: int = 9, steps: int = 8, tile_width: int = 128) -> list[Path]:
-    """Write manifold grids (one per head and region) and closed-to-open interpolations (one per region,
-    the heads in rows) as PNG into ``out_dir``; returns the files written."""
+            grid: int = 9, steps: int = 8, tile_width: int = 128,
+            results: Sequence[dict[str, dict[str, Any]]] | None = None) -> list[Path]:
+    """Write manifold grids (one per head and region), closed-to-open interpolations (one per region, the
+    heads in rows), the interpolation score's paths with their nearest training patches (one per region)
+    and the sharpness ratios (one chart) as PNG into ``out_dir``; returns the files written.
+
+    ``results``: each head's :func:`evaluate` results, in the order of ``heads``, for the sharpness chart
+    and the scores in the labels (evaluated here when left out)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -408,7 +563,83 @@ def figures(heads: Sequence[str | Path], dataset: str | Path, out_dir: str | Pat
         ax.set_yticks([(th + 2) * i + th / 2 for i in range(len(rows))], row_labels)
         ax.set_title(f"{name}: closed (frame {int(data['frame'][i0])}) to open (frame {int(data['frame'][i1])})")
         save(fig, out_dir / f"interpolation_{name}.png")
+
+    if results is None:
+        results = [evaluate(h, dataset, registry=registry) for h in heads]
+    for name in regions:
+        _nearest_figure(name, dataset, loaded, labels, results, tile_width, plt, save, out_dir)
+    _sharpness_figure(regions, labels, results, plt, save, out_dir)
     return written
+
+
+def _nearest_figure(name: str, dataset: str | Path, loaded, labels, results, tile_width: int, plt, save,
+                    out_dir: Path) -> None:
+    """The interpolation score's first path per head (decodes) with each decode's nearest training patch
+    below it and their distance: a ghosted intermediate has a far nearest patch."""
+    from facerig.capture.dataset import load_region_frames
+
+    try:
+        data = load_region_frames(Path(dataset), name, "train")
+    except FacerigError:
+        return
+    if len(data["patches"]) < 2:
+        return
+    rows, row_labels, dists = [], [], []
+    for (_, models), label, res in zip(loaded, labels, results, strict=True):
+        if name not in models:
+            continue
+        paths = interpolation_paths(models[name], data["patches"], data["vertices"], pairs=1)
+        rows.append(paths["decoded"][0])
+        rows.append(data["patches"][paths["nearest"][0]].astype(np.float32) / 255.0)
+        score = res.get(name, {}).get("interpolation_score")
+        row_labels += [f"{label}: decoded\n(score {_fmt(score, '.4f')})", f"{label}: nearest\ntraining patch"]
+        dists.append(paths["distance"][0])
+    if not rows:
+        return
+    cols = INTERP_POINTS
+    tiles = _tile(np.concatenate(rows), tile_width)
+    img = _grid_image(tiles, len(rows), cols)
+    th, tw = tiles.shape[1:3]
+    fig, ax = plt.subplots(figsize=(min(img.shape[1] / 80 + 2.0, 30), img.shape[0] / 80 + 1.2))
+    ax.imshow(img)
+    for r, dist in enumerate(dists):
+        for j, d in enumerate(dist):
+            ax.text((tw + 2) * j + 3, (th + 2) * (2 * r + 1) + th - 4, f"{d:.3f}", color="yellow", fontsize=7,
+                    bbox={"facecolor": "black", "alpha": 0.5, "pad": 1, "linewidth": 0})
+    ax.set_xticks([(tw + 2) * j + tw / 2 for j in range(cols)], [f"{x:.2f}" for x in np.linspace(0, 1, cols)])
+    ax.set_yticks([(th + 2) * i + th / 2 for i in range(len(rows))], row_labels, fontsize=8)
+    ax.set_title(f"{name}: decodes from the most closed to the most open training frame and their nearest "
+                 f"training patches (MAE); the score: the mean MAE of the points between the ends, over "
+                 f"{INTERP_PAIRS} such paths", fontsize=9)
+    save(fig, out_dir / f"interpolation_nearest_{name}.png")
+
+
+def _sharpness_figure(regions: Sequence[str], labels, results, plt, save, out_dir: Path) -> None:
+    """Bars of the sharpness ratio per region and head, train and val (1.0: as sharp as the frames)."""
+    if not regions or not results:
+        return
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(regions) * len(labels) / 2 + 2), 3.6))
+    width = 0.8 / (2 * len(labels))
+    x = np.arange(len(regions))
+    for k, (label, res) in enumerate(zip(labels, results, strict=True)):
+        for j, split in enumerate(SPLITS):
+            vals = [res.get(r, {}).get("sharpness", {}).get(split) for r in regions]
+            pos = x - 0.4 + width * (2 * k + j + 0.5)
+            bars = ax.bar(pos, [np.nan if v is None else v for v in vals], width, color=f"C{k}",
+                          hatch="//" if split == "val" else None, edgecolor="white",
+                          label=f"{label} {split}")
+            for b, v in zip(bars, vals, strict=True):
+                if v is not None:
+                    ax.text(b.get_x() + b.get_width() / 2, v, f"{v:.2f}", ha="center", va="bottom", fontsize=7)
+    ax.axhline(1.0, color="black", ls="--", lw=1)
+    ax.set_xticks(x, regions)
+    ax.set_ylabel("gradient magnitude: reconstruction / truth")
+    ax.set_title("sharpness (1.0 = as sharp as the frames; score = |ratio - 1|)", fontsize=9)
+    top = max([v for res in results for r in regions for v in res.get(r, {}).get("sharpness", {}).values()
+               if v is not None], default=1.0)
+    ax.set_ylim(0, max(1.0, top) * 1.3)
+    ax.legend(fontsize=7, ncol=len(labels), loc="upper center")
+    save(fig, out_dir / "sharpness.png")
 
 
 def _label(head, models) -> str:

@@ -16,13 +16,19 @@ from facerig.capture import dataset as ds
 from facerig.cli import eval as eval_cli
 from facerig.errors import FacerigError
 from facerig.models.evaluation import (
+    INTERP_POINTS,
     PSNR_CAP,
     closed_open_frames,
     evaluate,
     figures,
     format_table,
     geometry_mad,
+    gradient_magnitude,
+    interpolation_pairs,
+    interpolation_score,
+    nearest_patches,
     psnr,
+    sharpness_ratio,
     ssim,
     texture_mae,
 )
@@ -200,6 +206,119 @@ def test_closed_open_frames_picks_the_ends_of_the_opening():
     assert (closed, opened) == (0, 9)  # frame 9 has the widest dark bar
 
 
+# -- sharpness and interpolation --------------------------------------------------------------------------
+def _textured(n: int, h: int = 24, w: int = 32, seed: int = 0) -> np.ndarray:
+    """(n, h, w, 3) images in [0, 1] with edges and fine texture."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w]
+    out = []
+    for _ in range(n):
+        img = 0.5 + 0.3 * np.sign(np.sin(xx / rng.uniform(1.5, 3.0) + rng.uniform(0, 6)))[..., None] * np.ones(3)
+        img += rng.normal(0, 0.05, (h, w, 3))
+        img[yy > h * rng.uniform(0.3, 0.7)] *= 0.5
+        out.append(np.clip(img, 0, 1))
+    return np.stack(out)
+
+
+def test_gradient_magnitude_of_known_images():
+    flat = np.full((2, 8, 8, 3), 0.3)
+    np.testing.assert_array_equal(gradient_magnitude(flat), 0.0)
+    ramp = np.broadcast_to(np.arange(8.0)[None, None, :, None] * 0.1, (1, 8, 8, 3))
+    np.testing.assert_allclose(gradient_magnitude(ramp), 0.1, rtol=1e-5)  # dx = 0.1 everywhere, dy = 0
+    assert sharpness_ratio(flat, flat) is None  # nothing to compare with
+
+
+def test_a_blurred_reconstruction_scores_worse_sharpness_than_the_exact_one():
+    from scipy.ndimage import gaussian_filter
+
+    truth = _textured(4)
+    blurred = gaussian_filter(truth, sigma=(0, 1.5, 1.5, 0))
+    assert sharpness_ratio(truth, truth) == pytest.approx(1.0)
+    ratio = sharpness_ratio(blurred, truth)
+    assert ratio < 0.7  # blurred: less gradient than the truth
+    assert abs(ratio - 1) > abs(sharpness_ratio(truth, truth) - 1) + 0.3
+
+
+def test_evaluate_reports_sharpness_per_split(tmp_path):
+    head, data = make_dataset_and_head(tmp_path)  # a perfect reconstruction
+    entry = evaluate(head, data, registry=REGISTRY)["eyes"]
+    for split in ("train", "val"):
+        assert entry["sharpness"][split] == pytest.approx(1.0)
+        assert entry["sharpness_score"][split] == pytest.approx(0.0, abs=1e-9)
+    assert entry["interpolation_score"] is not None and entry["interpolation_score"] >= 0
+    assert entry["interpolation"]["points"] == INTERP_POINTS and entry["interpolation"]["pairs"]
+    json.dumps(entry, allow_nan=False)
+
+
+def test_nearest_patches_is_exact():
+    rng = np.random.default_rng(3)
+    refs = rng.integers(0, 256, (70, 5, 6, 3), dtype=np.uint8)  # more than one chunk
+    queries = refs[[3, 41, 69]].astype(np.float32) / 255 + 0.01
+    idx, dist = nearest_patches(queries, refs)
+    assert idx.tolist() == [3, 41, 69]
+    np.testing.assert_allclose(dist, 0.01, atol=1e-5)
+
+
+class _PathModel(RegionModel):
+    """A 1-D model of the synthetic 'opening' patches: decode(z) is the patch with the bar opened by
+    ``z`` (``manifold``: a real expression for every z) or the cross-fade of the closed and open patches
+    (``crossfade``: PCA's path); encode(patch) reads the opening off the patch."""
+
+    plugin_name = "path"
+
+    def __init__(self, kind: str, closed: np.ndarray, opened: np.ndarray, vertices: np.ndarray):
+        self.kind, self.closed, self.opened, self.v = kind, closed, opened, vertices
+        self.latent_dim = 1
+        self.latent_bounds = np.float32([[-4.0, 4.0]])
+        self.patch_shape = closed.shape[:2]
+        self.vertex_count = len(vertices)
+
+    def decode_batch(self, z):
+        a = np.clip(np.asarray(z, np.float32)[:, 0], 0, 1)
+        if self.kind == "crossfade":
+            p = (1 - a)[:, None, None, None] * self.closed + a[:, None, None, None] * self.opened
+        else:
+            p = np.stack([_bar(ai, *self.patch_shape) for ai in a])
+        return p.astype(np.float32), np.repeat(self.v[None], len(a), 0)
+
+    def encode(self, patch, vertices):
+        return np.float32([(patch[..., 0] < 0.2).mean() / (self.opened[..., 0] < 0.2).mean()])
+
+    def _config(self):
+        return {}
+
+    def _tensors(self):
+        return {}
+
+    @classmethod
+    def _from_saved(cls, config, tensors):
+        raise NotImplementedError
+
+
+def _bar(a: float, h: int, w: int) -> np.ndarray:
+    """A 'mouth' patch opened by a in [0, 1]: a dark bar of height a * (h - 2) on a textured skin."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    p = np.stack([0.6 + 0.1 * np.sin(xx / 3), 0.5 + 0.1 * np.cos(yy / 2), 0.45 + 0 * xx], -1)
+    p[np.abs(yy - h / 2 + 0.5) < a * (h / 2 - 1)] = 0.1
+    return p
+
+
+def test_a_crossfade_scores_worse_interpolation_than_a_path_through_real_frames():
+    h, w = 16, 20
+    openings = np.linspace(0, 1, 30)
+    patches = (np.stack([_bar(a, h, w) for a in openings]) * 255 + 0.5).astype(np.uint8)
+    vertices = np.zeros((len(openings), 4, 3), np.float32)
+    pairs = interpolation_pairs(patches, 3)
+    assert len(pairs) == 3  # closed frames paired with open ones
+    assert all(openings[c] < 0.2 and openings[o] > 0.8 for c, o in pairs)
+    closed, opened = _bar(0, h, w), _bar(1, h, w)
+    through = interpolation_score(_PathModel("manifold", closed, opened, vertices[0]), patches, vertices)
+    fade = interpolation_score(_PathModel("crossfade", closed, opened, vertices[0]), patches, vertices)
+    assert through["score"] < 0.01  # every intermediate is (nearly) a real frame
+    assert fade["score"] > 3 * through["score"] + 0.01  # the cross-fade's half-dark bars exist in no frame
+    assert fade["score"] > 3 * fade["ends"]  # and not for want of reconstructing the ends
+
+
 # -- evaluate ----------------------------------------------------------------------------------------------
 def test_evaluate_perfect_model_and_json_shape(tmp_path):
     head, data = make_dataset_and_head(tmp_path)
@@ -265,6 +384,7 @@ def test_table_has_every_row_and_the_paper_values(tmp_path):
     assert lines[0].startswith("| region") and "PSNR" in lines[0] and "paper VAE geometry" in lines[0]
     assert len(lines) == 2 + 2  # header, rule, train, val
     assert "0.000274" in table and "0.0163" in table and "0.0500" in table
+    assert "sharpness score" in lines[0] and "interpolation score" in lines[0]
     two = format_table([("a", res), ("b", res)])
     assert len(two.splitlines()) == 2 + 4
 
@@ -288,8 +408,8 @@ def test_figures_are_written(three_heads, tmp_path):
     written = figures([heads["pca"], heads["gplvm"], heads["lookup"]], data, tmp_path / "fig", registry=REGISTRY,
                       grid=5, steps=4)
     names = sorted(p.name for p in written)
-    assert names == ["interpolation_eyes.png", "manifold_eyes_gplvm.png", "manifold_eyes_lookup.png",
-                     "manifold_eyes_pca.png"]
+    assert names == ["interpolation_eyes.png", "interpolation_nearest_eyes.png", "manifold_eyes_gplvm.png",
+                     "manifold_eyes_lookup.png", "manifold_eyes_pca.png", "sharpness.png"]
     for p in written:
         assert p.stat().st_size > 1000
         with Image.open(p) as im:
