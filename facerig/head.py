@@ -1,7 +1,8 @@
 """The head asset (SPEC §3): a folder with ``head.toml``, a texture PNG and a mesh file.
 
 ``head.toml`` names the texture, the mesh (``mesh.safetensors``: vertices, triangles, UVs and an optional
-deformation basis), the camera and the animated regions.  :func:`load_head` validates all of it and
+deformation basis), the camera, the animated regions and, optionally, a background ``plate`` at the
+head's camera (an image the face is rendered over with ``facerig serve --plate head``).  :func:`load_head` validates all of it and
 names the file and field at fault; :func:`save_head` writes the same layout back.
 """
 
@@ -89,6 +90,7 @@ class HeadSpec:
     metres_per_unit: float = 1.0
     camera: CameraSpec = field(default_factory=CameraSpec)
     regions: tuple[RegionSpec, ...] = ()
+    plate: str = ""  # optional: the head's own background plate at its camera (``facerig serve --plate head``)
 
     def validate(self) -> None:
         if self.version != HEAD_FORMAT_VERSION:
@@ -126,6 +128,11 @@ class Head:
 
     def region_path(self, name: str) -> Path:
         return self.root / self.region(name).path
+
+    @property
+    def plate_path(self) -> Path | None:
+        """The head's own plate (head.toml ``plate``), or None when it has none."""
+        return self.root / self.spec.plate if self.spec.plate else None
 
 
 def vertices_in_roi(uvs: np.ndarray, roi: tuple[int, int, int, int], width: int, height: int) -> np.ndarray:
@@ -217,6 +224,9 @@ def load_head(root: str | Path) -> Head:
         if not (root / region.path).is_dir():
             raise ConfigError(f"{src}: {key}.path: model folder {root / region.path} does not exist")
         region_vertices[region.name] = idx
+
+    if spec.plate and not (root / spec.plate).is_file():
+        raise ConfigError(f"{src}: plate: file {root / spec.plate} does not exist")
 
     for arr in (texture, vertices, triangles, uvs, basis):
         arr.setflags(write=False)

@@ -42,6 +42,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=".glb: the largest vertex error the morph targets may leave, in millimetres (default 0.1)")
     p.add_argument("--max-targets", type=positive_int, default=32, metavar="K",
                    help=".glb: at most K morph targets (default 32)")
+    p.add_argument("--plate", default="none", metavar="FILE",
+                   help="video and PNG frames: render over this background plate at the head's camera, the face's "
+                        "border feathered into it; 'head' for the head's own plate (default none)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -54,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     options = OfflineOptions(
         size=args.size, fps=args.fps, smoothing=args.smoothing, decode=args.decode, crf=args.crf,
         preset=args.preset, obj_textures=args.obj_textures, morph_tolerance_m=args.morph_error * 1e-3,
-        max_targets=args.max_targets, progress=not args.no_progress)
+        max_targets=args.max_targets, progress=not args.no_progress, plate=args.plate)
     result = render(args.track, args.out, args.head, options,
                     on_start=lambda rt: logging.getLogger("facerig").info(
                         "rendering %s with head %r at %dx%d; GL: %s", args.track, rt.head.spec.name,

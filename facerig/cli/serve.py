@@ -51,6 +51,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--show", metavar="DIR",
                    help="show folder: show.toml (presets, clips, cues) and takes/ (default ./facerig-show; created "
                         "only when something is saved or recorded); 'none' for no show")
+    s.add_argument("--plate", metavar="FILE",
+                   help="render the face over this background plate, an image at the head's camera (scaled to the "
+                        "output height and centred), its border feathered into it; 'head' for the head's own plate "
+                        "(the demo head's is the portrait it was built from); 'none' (the default) for the plain "
+                        "background")
     for key, text in ENDPOINT_FLAGS.items():
         s.add_argument("--" + key.replace("_", "-"), dest=key, metavar="ENDPOINT", help=text + "; 'none' disables")
     return s
@@ -92,6 +97,10 @@ def serve_config(args: argparse.Namespace):
         changes["head"] = str(args.head)
     if args.show is not None:
         changes["show"] = args.show
+    if args.plate is not None:
+        if not args.plate:
+            raise FacerigError("--plate: expected an image file, 'head' or 'none'")
+        changes["plate"] = args.plate
     return dataclasses.replace(cfg, **changes)
 
 

@@ -16,6 +16,9 @@ multi-view capture (§4):
    smoothed share of the displacement -- so the rest of the motion lands in the texture, as the paper's
    dynamic textures do.  The region's vertices are the proxy's.
 
+The head ships its plate (``plate.png``, ``facerig serve --plate head``): the portrait as the head's
+camera sees it (``facerig.demo.plate``).
+
 Latent meaning (axes aligned with the capture's parameters by an orthogonal rotation, which keeps the
 latents whitened):
 
@@ -59,6 +62,7 @@ from facerig.capture.facemesh import (
     OUTER_UPPER,
     facemesh_landmarks,
 )
+from facerig.demo.plate import PLATE_FILE, render_plate, write_plate
 from facerig.geom.raster import image_sampler, locate, rasterize
 from facerig.head import CameraSpec, HeadSpec, MeshSpec, RegionSpec, TextureSpec, save_head, vertices_in_roi
 
@@ -163,9 +167,12 @@ def build_demo_head(out: Path, size: int = 512, grid: int = 9, progress: bool = 
         metres_per_unit=0.001,
         camera=demo_camera(vertices),
         regions=tuple(regions),
+        plate=PLATE_FILE,
     )
     basis = deformation_basis(np.stack(deformations), BASIS_MODES)
     tex8 = np.clip(np.round(texture * 255.0), 0, 255).astype(np.uint8)
+    # The plate (serve --plate head): the portrait itself, through the head's camera.
+    write_plate(out / PLATE_FILE, render_plate(face.photo, face.xy, vertices, face.triangles, spec.camera))
     save_head(out, spec, tex8, vertices, face.triangles, uvs, basis)
     if dataset is not None:
         write_dataset(Path(dataset), out, face, uvs, texmap, rois, capture, dataset_grid, progress)

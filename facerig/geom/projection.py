@@ -29,3 +29,12 @@ def perspective(fov_y_deg: float, aspect: float, near: float, far: float) -> np.
     m[2, 3] = 2 * far * near / (near - far)
     m[3, 2] = -1.0
     return m
+
+
+def to_pixels(points: np.ndarray, view: np.ndarray, proj: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(N, 3) world points -> (N, 2) image positions in pixels (x right, y down, pixel (row i, column j)
+    centred at (j + 0.5, i + 0.5)) through a ``look_at`` view and a ``perspective`` projection."""
+    p = np.asarray(points, dtype=np.float64)
+    clip = np.concatenate([p, np.ones((len(p), 1))], axis=1) @ (proj @ view).T
+    ndc = clip[:, :2] / clip[:, 3:4]
+    return np.stack([(ndc[:, 0] + 1.0) * 0.5 * width, (1.0 - ndc[:, 1]) * 0.5 * height], axis=1)

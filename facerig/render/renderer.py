@@ -26,22 +26,30 @@ from facerig.wire.pose import head_rotation
 
 T = TypeVar("T")
 
+SHADING_MODES = ("lambert", "relative", "none")  # the fragment shader's ``shading`` values, in order
 PIVOT_DEPTH_SHARE = 0.7  # the pivot sits this share of the mesh's width behind its front-most point
 
 VERTEX_SHADER = """
 #version 330
 uniform mat4 mvp;
 uniform mat4 model_view;
+uniform mat4 view;
 in vec3 in_position;
 in vec3 in_normal;
+in vec3 in_rest_normal;  // the neutral mesh's normal (relative shading)
 in vec2 in_uv;
+in float in_border;       // distance from the mesh's outer border (mesh units): the plate's feather
 out vec3 v_normal;
+out vec3 v_rest_normal;
 out vec3 v_view_pos;
 out vec2 v_uv;
+out float v_border;
 void main() {
     vec4 p = model_view * vec4(in_position, 1.0);
     v_view_pos = p.xyz;
+    v_border = in_border;
     v_normal = mat3(model_view) * in_normal;
+    v_rest_normal = mat3(view) * in_rest_normal;  // the head unposed, as it was captured
     v_uv = vec2(in_uv.x, 1.0 - in_uv.y);  // texture rows are uploaded top row first
     gl_Position = mvp * vec4(in_position, 1.0);
 }
@@ -52,16 +60,50 @@ FRAGMENT_SHADER = """
 uniform sampler2D albedo;
 uniform vec3 light_dir;   // in view space, towards the light
 uniform float ambient;
+uniform float feather;    // > 0: alpha ramps from 0 at the outer border to 1 this far in (over a plate)
+uniform int shading;      // 0: lambert; 1: relative to the neutral mesh's own (the texture's light); 2: none
 in vec3 v_normal;
+in vec3 v_rest_normal;
 in vec3 v_view_pos;
+in vec2 v_uv;
+in float v_border;
+out vec4 f_color;
+float lambert(vec3 n) {
+    if (dot(n, -v_view_pos) < 0.0) n = -n;  // two-sided: the face mask has no back
+    return ambient + (1.0 - ambient) * max(dot(n, normalize(light_dir)), 0.0);
+}
+void main() {
+    float shade = 1.0;
+    if (shading == 0) {
+        shade = lambert(normalize(v_normal));
+    } else if (shading == 1) {
+        shade = clamp(lambert(normalize(v_normal)) / max(lambert(normalize(v_rest_normal)), 1e-3), 0.0, 2.0);
+    }
+    vec3 c = texture(albedo, v_uv).rgb * shade;
+    float alpha = feather > 0.0 ? smoothstep(0.0, feather, v_border) : 1.0;
+    f_color = vec4(c, alpha);
+}
+"""
+
+# The plate: one triangle that covers the viewport, the image's top row at the framebuffer's first row
+# (as the face's flipped projection puts it).
+PLATE_VERTEX_SHADER = """
+#version 330
+out vec2 v_uv;
+void main() {
+    vec2 p = vec2(float((gl_VertexID << 1) & 2), float(gl_VertexID & 2));  // (0,0) (2,0) (0,2)
+    v_uv = p;
+    gl_Position = vec4(p * 2.0 - 1.0, 0.0, 1.0);
+}
+"""
+
+PLATE_FRAGMENT_SHADER = """
+#version 330
+uniform sampler2D plate;
 in vec2 v_uv;
 out vec4 f_color;
 void main() {
-    vec3 n = normalize(v_normal);
-    if (dot(n, -v_view_pos) < 0.0) n = -n;  // two-sided: the face mask has no back
-    float diffuse = max(dot(n, normalize(light_dir)), 0.0);
-    vec3 c = texture(albedo, v_uv).rgb * (ambient + (1.0 - ambient) * diffuse);
-    f_color = vec4(c, 1.0);
+    f_color = vec4(texture(plate, v_uv).rgb, 1.0);
 }
 """
 
@@ -130,12 +172,24 @@ class Renderer:
         self.vbo = ctx.buffer(reserve=self.vertex_count * 24, dynamic=True)
         self.uvbo = ctx.buffer(np.ascontiguousarray(uvs, dtype=np.float32).tobytes())
         self.ibo = ctx.buffer(self.triangles.tobytes())
+        # Per-vertex distance from the outer border: only read while a plate is set (feather > 0); and the
+        # neutral mesh's normals, only read by the relative shading (set_shading).
+        self.borderbo = ctx.buffer(np.zeros(self.vertex_count, np.float32).tobytes())
+        self.restbo = ctx.buffer(np.tile(np.float32([0.0, 0.0, 1.0]), self.vertex_count).tobytes())
         self.vao = ctx.vertex_array(
             self.program,
-            [(self.vbo, "3f 3f", "in_position", "in_normal"), (self.uvbo, "2f", "in_uv")],
+            [(self.vbo, "3f 3f", "in_position", "in_normal"), (self.uvbo, "2f", "in_uv"),
+             (self.borderbo, "1f", "in_border"), (self.restbo, "3f", "in_rest_normal")],
             index_buffer=self.ibo,
             index_element_size=4,
         )
+        self.plate = None  # the background texture (set_plate), drawn before the face
+        self.plate_program = None
+        self.plate_vao = None
+        self.program["feather"].value = 0.0
+        self._has_border = False
+        self.shading = "lambert"
+        self.program["shading"].value = 0
         samples = min(samples, ctx.max_samples) if samples > 1 else 0
         self.samples = samples
         self.fbo = ctx.simple_framebuffer((self.width, self.height), components=4, samples=samples)
@@ -165,6 +219,27 @@ class Renderer:
         model_view = self._view @ self._model
         self.program["mvp"].write((self._proj @ model_view).T.astype("f4").tobytes())
         self.program["model_view"].write(model_view.T.astype("f4").tobytes())
+        self.program["view"].write(self._view.T.astype("f4").tobytes())
+
+    @_current
+    def set_shading(self, mode: str, rest_vertices: np.ndarray | None = None) -> None:
+        """How the texture is lit.  ``lambert`` (the default): ambient plus diffuse from a light fixed to
+        the camera.  ``relative``: the texture is taken to hold the light it was captured in (a captured
+        head's does), so a vertex is shaded by how much its lambert term changed from the neutral mesh
+        ``rest_vertices`` (the neutral face renders exactly as its texture; a turned head or an opening
+        jaw is shaded by the change): what matches the face to its own plate.  ``none``: the texture as it is."""
+        if mode not in SHADING_MODES:
+            raise ValueError(f"shading: expected one of {', '.join(SHADING_MODES)}, not {mode!r}")
+        if mode == "relative":
+            if rest_vertices is None:
+                raise ValueError("relative shading needs the neutral mesh (rest_vertices)")
+            rest = np.asarray(rest_vertices, dtype=np.float32)
+            if rest.shape != (self.vertex_count, 3):
+                raise ValueError(f"rest_vertices: expected ({self.vertex_count}, 3), got {rest.shape}")
+            normals = vertex_normals(rest, self.triangles, np.float32)
+            self.restbo.write(np.ascontiguousarray(normals, dtype=np.float32).tobytes())
+        self.shading = mode
+        self.program["shading"].value = SHADING_MODES.index(mode)
 
     @_current
     def set_texture(self, texture: np.ndarray) -> None:
@@ -200,6 +275,44 @@ class Renderer:
         self.texture.build_mipmaps()
 
     @_current
+    def set_plate(self, plate: np.ndarray | None, border: np.ndarray | None = None, feather: float = 0.0) -> None:
+        """Render over ``plate`` ((H, W, 3) uint8 at the output size, top row first; None: the plain
+        background again), the face's outer border feathered into it: ``border`` is each vertex's
+        distance from the mesh's outer border (:func:`facerig.render.plate.border_distance`), ``feather``
+        the width of the ramp in mesh units (0: a hard edge).  Also the way to change the plate per frame
+        (a capture frame): the texture is re-used while the size stays."""
+        if plate is None:
+            if self.plate is not None:
+                self.plate.release()
+            self.plate = None
+            self.program["feather"].value = 0.0
+            return
+        data = np.ascontiguousarray(plate[..., :3], dtype=np.uint8)
+        if data.shape[:2] != (self.height, self.width):
+            raise ValueError(f"plate is {data.shape[1]}x{data.shape[0]}, the output {self.width}x{self.height}: "
+                             "fit it first (facerig.render.plate.fit_plate)")
+        if self.plate_program is None:
+            self.plate_program = self.ctx.program(vertex_shader=PLATE_VERTEX_SHADER,
+                                                  fragment_shader=PLATE_FRAGMENT_SHADER)
+            self.plate_vao = self.ctx.vertex_array(self.plate_program, [])
+        if self.plate is None:
+            self.plate = self.ctx.texture((self.width, self.height), 3, data)
+            self.plate.filter = (self.ctx.NEAREST, self.ctx.NEAREST)  # one texel per pixel
+            self.plate.repeat_x = self.plate.repeat_y = False
+        else:
+            self.plate.write(data)
+        if border is not None:
+            b = np.asarray(border, dtype=np.float32)
+            if b.shape != (self.vertex_count,):
+                raise ValueError(f"border: expected ({self.vertex_count},) distances, got {b.shape}")
+            b = np.where(np.isfinite(b), b, np.float32(3.0e38))  # a closed mesh: no border, alpha 1
+            self.borderbo.write(np.ascontiguousarray(b).tobytes())
+            self._has_border = True
+        if feather > 0 and not self._has_border:
+            raise ValueError("feather needs the vertices' border distances (border=) at least once")
+        self.program["feather"].value = max(0.0, float(feather))
+
+    @_current
     def draw(self, vertices: np.ndarray, model: np.ndarray | None = None) -> None:
         """Draw ``vertices`` (V, 3) with the current texture into the framebuffer (no readback yet).
 
@@ -215,10 +328,20 @@ class Renderer:
         self.vbo.write(np.ascontiguousarray(interleaved, dtype=np.float32).tobytes())
         self.fbo.use()
         self.fbo.clear(*self.background, 1.0)
-        self.ctx.enable(self.ctx.DEPTH_TEST)
+        ctx = self.ctx
+        if self.plate is not None:  # the plate first (no depth test, so no depth written), then the face over it
+            ctx.disable(ctx.DEPTH_TEST)
+            self.plate.use(1)
+            self.plate_program["plate"].value = 1
+            self.plate_vao.render(vertices=3)
+            ctx.enable(ctx.BLEND)
+            ctx.blend_func = ctx.SRC_ALPHA, ctx.ONE_MINUS_SRC_ALPHA
+        ctx.enable(ctx.DEPTH_TEST)
         self.texture.use(0)
         self.program["albedo"].value = 0
         self.vao.render()
+        if self.plate is not None:
+            ctx.disable(ctx.BLEND)
         # Wait for the rasteriser here, so a timing of draw() is the rendering and one of read() the
         # resolve and copy (the readback would wait for it anyway: no throughput is lost).
         self.ctx.finish()
@@ -244,7 +367,8 @@ class Renderer:
     @_current
     def release(self) -> None:
         self._previous_fbo.use()
-        for obj in (self.vao, self.vbo, self.uvbo, self.ibo, self.fbo, self.texture):
+        for obj in (self.vao, self.vbo, self.uvbo, self.borderbo, self.restbo, self.ibo, self.fbo, self.texture, self.plate,
+                    self.plate_vao, self.plate_program):
             if obj is not None:
                 obj.release()
         if self.resolve is not self.fbo:

@@ -157,10 +157,18 @@ class RenderOptions:
     samples: int = 4  # MSAA samples (0 or 1 turns it off)
     background: tuple[float, float, float] = (0.08, 0.08, 0.09)
     gl_threads: int = 0  # llvmpipe's rasteriser threads (LP_NUM_THREADS); 0 = Mesa's default (all cores)
+    plate_feather: float = 0.06  # --plate: the face's border fades into the plate over this share of its width
+    # "lambert" (ambient + diffuse), "relative" (the texture's own light, shaded by the change from the
+    # neutral mesh), "none" (unlit), "auto": relative over a plate, lambert without
+    shading: str = "auto"
 
     def validate(self) -> None:
         if self.gl_threads < 0:
             raise ValueError("gl_threads: must be >= 0")
+        if self.shading not in ("auto", "lambert", "relative", "none"):
+            raise ValueError("shading: must be auto, lambert, relative or none")
+        if not 0 <= self.plate_feather <= 0.5:
+            raise ValueError("plate_feather: must be between 0 and 0.5 (a share of the face's width)")
 
 
 @dataclass(frozen=True)
@@ -169,6 +177,7 @@ class ServeConfig:
 
     head: str = ""  # head folder; empty = the built-in demo head
     show: str = "facerig-show"  # show folder (presets, clips, cues, takes) from the working directory; "none"
+    plate: str = "none"  # background plate at the head's camera: an image FILE, "head" (the head's own), "none"
     fps: float = 30.0
     width: int = 512
     height: int = 512
@@ -199,6 +208,8 @@ class ServeConfig:
             raise ValueError("pipeline_depth: must be 1 or 2")
         if not self.show:
             raise ValueError('show: a folder, or "none"')
+        if not self.plate:
+            raise ValueError('plate: an image file, "head" or "none"')
 
 
 def load_serve_config(path: str | Path) -> ServeConfig:

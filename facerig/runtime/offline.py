@@ -209,7 +209,7 @@ class OfflineRuntime:
     """
 
     def __init__(self, head: Head, size: tuple[int, int] = (512, 512), decode: str = "grid",
-                 smoothing: float = 0.0, registry: Registry | None = None) -> None:
+                 smoothing: float = 0.0, registry: Registry | None = None, plate: str = "none") -> None:
         from facerig.compose.pipeline import DecodeOptions
         from facerig.runtime.config import EndpointsConfig, ServeConfig
         from facerig.runtime.server import Server
@@ -220,7 +220,7 @@ class OfflineRuntime:
             raise RenderError(f"--smoothing {smoothing}: expected a time constant in seconds >= 0")
         off = EndpointsConfig(**{f.name: "none" for f in dataclasses.fields(EndpointsConfig)})
         threads = max(1, min(4, os.cpu_count() or 1))  # one frame at a time: decoding may take every core
-        cfg = ServeConfig(show="none", endpoints=off, width=size[0], height=size[1], pipeline_depth=1,
+        cfg = ServeConfig(show="none", endpoints=off, width=size[0], height=size[1], pipeline_depth=1, plate=plate,
                           decode=DecodeOptions(cache="grid" if decode == "grid" else "none", torch_threads=threads),
                           smoothing=SmoothingConfig(time_constant=smoothing))
         self.decode = decode
@@ -354,6 +354,7 @@ class OfflineOptions:
     morph_tolerance_m: float = 1e-4  # .glb: the largest vertex error the morph targets may leave (metres)
     max_targets: int = 32  # .glb: at most this many morph targets
     progress: bool = False
+    plate: str = "none"  # video and PNG frames over a background plate: an image file, "head" or "none"
 
 
 @dataclass
@@ -428,7 +429,10 @@ def render(track_path: str | os.PathLike[str], out: str | os.PathLike[str], head
     track = read_track(track_path, fps=options.fps or DEFAULT_FPS)
     fps = track_fps(track, options.fps)
     head = load_head(head_dir if head_dir is not None else demo_head_path())
-    with OfflineRuntime(head, options.size, options.decode, options.smoothing, registry) as rt:
+    if options.plate != "none" and spec.kind not in ("video", "png"):
+        log.warning("--plate: a %s holds meshes, not frames; the plate is not used", spec.kind)
+        options = dataclasses.replace(options, plate="none")
+    with OfflineRuntime(head, options.size, options.decode, options.smoothing, registry, options.plate) as rt:
         check_regions(track, head, rt.region_dims, str(track_path))
         if on_start is not None:
             on_start(rt)

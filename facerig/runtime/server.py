@@ -74,6 +74,9 @@ class Server:
         self.config = config
         self.head = head
         self.registry = registry
+        # The plate first: a missing, unreadable or huge file is one line before anything slow loads.
+        self.plate_source, self._plate_image = plate_for(config.plate, head)
+        self.plate_info: dict[str, Any] | None = None
         self.models = load_region_models(head, registry)
         bounds = {name: m.latent_bounds for name, m in self.models.items()}
         # ARKit coefficients <-> latents (VMC, Live Link in and out): the head's mapping file or the default.
@@ -121,6 +124,12 @@ class Server:
                 samples=cfg.render.samples, background=cfg.render.background,
             )
             self.renderer.set_texture(self.compositor.texture)
+            if self._plate_image is not None:
+                self._set_plate()
+            shading = cfg.render.shading
+            if shading == "auto":  # over its plate, the texture's own light; on a plain background, lit
+                shading = "relative" if self._plate_image is not None else "lambert"
+            self.renderer.set_shading(shading, self.head.vertices)
             self._finish(self.preparer.prepare(self.control.snapshot()), publish=False)
             self._start_grids(wait_for_grids)
             topology = Topology(self.head.triangles, self.head.uvs)
@@ -160,6 +169,23 @@ class Server:
         except BaseException:
             self.close()
             raise
+
+    def _set_plate(self) -> None:
+        """Fit the plate to the output once and hand it to the renderer with the face's border distances."""
+        from facerig.render.plate import border_distance, feather_width, fit_plate
+
+        cfg = self.config
+        image = self._plate_image
+        plate = fit_plate(image, cfg.width, cfg.height, f"plate {self.plate_source}")
+        cam = self.head.spec.camera
+        border = border_distance(self.head.vertices, self.head.triangles, np.subtract(cam.target, cam.position))
+        feather = feather_width(self.head.vertices, cfg.render.plate_feather)
+        self.renderer.set_plate(plate, border, feather)
+        self.plate_info = {"file": str(self.plate_source), "size": [int(image.shape[1]), int(image.shape[0])],
+                           "feather": round(feather, 3), "feathered": bool(np.isfinite(border).any()),
+                           "shading": cfg.render.shading}
+        log.info("plate %s (%dx%d) behind the face, its border feathered over %.3g mesh units", self.plate_source,
+                 image.shape[1], image.shape[0], feather)
 
     def _arkit_opts(self, cls: type, options: dict[str, Any]) -> dict[str, Any]:
         """``options`` plus the head's ARKit mapping for a plugin that asks for it (VMC, Live Link)."""
@@ -455,6 +481,7 @@ class Server:
             "sources": {c.name: c.stats() for c in self.controllers},
             "mixer": self.control.mixer_status(),
             "show": self.show.status() if self.show is not None else None,
+            "plate": self.plate_info,
         }
         with self._status_lock:
             self._status = status
@@ -473,6 +500,23 @@ class Server:
                 f"(p99 {st.get('frame_ms_p99', 0):5.1f}) | latency {'-' if lat is None else f'{lat:.1f} ms'} "
                 f"| dropped {drops} | bad {bad}{_holders(st.get('mixer'))}{_show_line(st.get('show'))}"
                 f"{_web_line(st.get('sources', {}).get('web'))}")
+
+
+def plate_for(value: str, head: Head) -> tuple[str | None, np.ndarray | None]:
+    """``plate`` (serve config, ``--plate``): "none", "head" (the head's own, head.toml ``plate``) or an
+    image file -> (where it came from, the image); ConfigError, one line, when it cannot be had."""
+    from facerig.errors import ConfigError
+    from facerig.render.plate import read_plate
+
+    if value == "none":
+        return None, None
+    if value == "head":
+        path = head.plate_path
+        if path is None:
+            raise ConfigError(f"--plate head: head {head.spec.name!r} ({head.root}) has no plate (head.toml "
+                              f"'plate'); name an image file")
+        return str(path), read_plate(path, "--plate head:")
+    return value, read_plate(value)
 
 
 def _web_line(web: dict[str, Any] | None) -> str:

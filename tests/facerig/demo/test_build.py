@@ -37,7 +37,9 @@ def test_rebuild_loads_with_both_regions(small_head):
     assert head.texture.shape == (128, 128, 3)
     assert head.vertices.shape == (build.MESH_VERTICES, 3) and head.triangles.shape == (910, 3)
     assert head.spec.metres_per_unit == 0.001
-    assert sorted(p.name for p in small_head.iterdir()) == ["head.toml", "mesh.safetensors", "regions", "texture.png"]
+    assert sorted(p.name for p in small_head.iterdir()) == ["head.toml", "mesh.safetensors", "plate.png", "regions",
+                                                           "texture.png"]
+    assert head.plate_path == small_head / "plate.png"
     eyes, mouth = head.region("eyes").roi, head.region("mouth").roi
     assert eyes[1] + eyes[3] <= mouth[1], "eye and mouth rectangles must not overlap"
     for name, model in _models(head).items():
@@ -159,7 +161,7 @@ def test_committed_demo_head_loads_and_decodes():
     root = demo_head_path()
     files = {p.relative_to(root): p.stat().st_size for p in root.rglob("*") if p.is_file()}
     # SPEC §3: committed demo-head assets, 20 MB at most in all.  Two cpu-preset VAEs stored in float16
-    # (~9.6 MB), the PCA models beside them (~3 MB), mesh and texture: ~12.8 MB.
+    # (~9.6 MB), the PCA models beside them (~3 MB), mesh and texture: ~12.8 MB; the plate 0.4 MB.
     assert sum(files.values()) <= 20_000_000, sorted(files.items(), key=lambda kv: -kv[1])
     models = load_region_models(head, Registry())
     assert all(m.store_float16 for m in models.values())
@@ -169,3 +171,38 @@ def test_committed_demo_head_loads_and_decodes():
         assert patches.shape == (3, roi[3], roi[2], 3)
         assert verts.shape == (3, len(head.region_vertices[name]), 3)
         assert np.isfinite(verts).all() and patches.min() >= 0.0 and patches.max() <= 1.0
+
+
+@pytest.mark.gl
+def test_committed_plate_is_the_portrait_at_the_heads_camera(gl_context):
+    """The neutral face rendered over the demo head's plate, with the texture's own light, shows what the
+    plate shows: the plate is the portrait seen through the head's camera, aligned with the mesh."""
+    from facerig.render.plate import border_distance, feather_width, fit_plate, read_plate
+    from facerig.render.renderer import Renderer
+
+    head = load_head(demo_head_path())
+    plate = read_plate(head.plate_path)
+    assert plate.shape == (512, 910, 3)  # 16:9 at the camera's vertical field
+    fitted = fit_plate(plate, 256, 256)
+    r = Renderer(head.triangles, head.uvs, head.spec.camera, (256, 256), samples=0, ctx=gl_context)
+    r.set_texture(head.texture)
+    plain = r.render(head.vertices).copy()
+    face = np.abs(plain.astype(float) - np.round(np.array(r.background) * 255)).sum(-1) > 3
+    cam = head.spec.camera
+    r.set_plate(fitted, border_distance(head.vertices, head.triangles, np.subtract(cam.target, cam.position)),
+                feather_width(head.vertices))
+    r.set_shading("relative", head.vertices)
+    over = r.render(head.vertices).astype(float)
+    r.release()
+    from scipy import ndimage
+
+    assert face.mean() > 0.3
+    band = face & (ndimage.distance_transform_edt(face) < 12)  # where the face is blended into the plate
+
+    def error(dx: int, dy: int) -> float:
+        return float(np.abs(over - np.roll(fitted, (dy, dx), axis=(0, 1))).mean(-1)[band].mean())
+
+    aligned = error(0, 0)
+    assert aligned < 10.0  # 0..255, texture detail included
+    # Shifted by a few pixels either way the plate is further from the render: aligned, not merely similar.
+    assert all(error(dx, dy) > aligned + 0.5 for dx, dy in ((3, 0), (-3, 0), (0, 3), (0, -3)))
