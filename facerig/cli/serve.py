@@ -32,6 +32,8 @@ ENDPOINT_FLAGS = {
                "none; never facerig's own --vmc address)",
     "livelink_out": "Live Link Face packets out (Unreal's Live Link takes facerig as a face), HOST:PORT (default "
                     "none; Unreal listens on 11111)",
+    "ndi": "NDI video out: the frames as an NDI source called NAME (vision mixers, OBS, TouchDesigner list it); needs "
+           "pip install 'facerig[ndi]' (without it, one line at start and the rest serves) (default none)",
     "midi": "MIDI in: all (every input port, also ones plugged in later; the default), a port NAME, or virtual "
             "(a port called facerig that other programs send to); mapping in configs/midi.toml",
 }
@@ -58,6 +60,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "background")
     for key, text in ENDPOINT_FLAGS.items():
         s.add_argument("--" + key.replace("_", "-"), dest=key, metavar="ENDPOINT", help=text + "; 'none' disables")
+    s.add_argument("--vcam", nargs="?", const="auto", metavar="DEVICE",
+                   help="a virtual camera other programs open as a webcam: the first v4l2loopback device (--vcam "
+                        "alone) or DEVICE (e.g. /dev/video7); needs pip install 'facerig[vcam]' and, on Linux, "
+                        "modprobe v4l2loopback (without either, one line at start and the rest serves); 'none' "
+                        "disables (default)")
     return s
 
 
@@ -67,8 +74,8 @@ def serve_config(args: argparse.Namespace):
 
     cfg = load_serve_config(args.config) if args.config else ServeConfig()
     endpoints = cfg.endpoints
-    for key in ENDPOINT_FLAGS:
-        value = getattr(args, key)
+    for key in (*ENDPOINT_FLAGS, "vcam"):
+        value = getattr(args, key, None)
         if value is not None:
             endpoints = dataclasses.replace(endpoints, **{key: value})
     for key, (_, plugin) in ENDPOINTS.items():
@@ -88,6 +95,14 @@ def serve_config(args: argparse.Namespace):
             parse_udp_target(endpoints.livelink_out, "--livelink-out")
         if endpoints.vmc_out != "none":
             check_vmc_out(endpoints.vmc_out, endpoints.vmc)
+    if endpoints.ndi != "none":
+        from facerig.sinks.ndi import check_ndi_name
+
+        check_ndi_name(endpoints.ndi)
+    if endpoints.vcam != "none":
+        from facerig.sinks.vcam import check_device
+
+        check_device(endpoints.vcam)
     changes = {"endpoints": endpoints}
     if args.fps is not None:
         changes["fps"] = args.fps

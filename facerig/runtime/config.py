@@ -28,6 +28,8 @@ ENDPOINTS: dict[str, tuple[str, str | None]] = {
     "video_out": (SINKS, "video"),
     "vmc_out": (SINKS, "vmc_out"),
     "livelink_out": (SINKS, "livelink_out"),
+    "ndi": (SINKS, "ndi"),
+    "vcam": (SINKS, "vcam"),
     "web": (CONTROLLERS, "web"),
     "midi": (CONTROLLERS, "midi"),
 }
@@ -48,6 +50,8 @@ class EndpointsConfig:
     video_out: str = "none"  # H.264: udp://HOST:PORT (MPEG-TS) or a .ts/.mp4/.mkv file
     vmc_out: str = "none"  # VMC out to a marionette, HOST:PORT (never facerig's own VMC input)
     livelink_out: str = "none"  # Live Link Face packets out, HOST:PORT (Unreal listens on 11111)
+    ndi: str = "none"  # NDI video out: the source NAME receivers list (the ndi extra: cyndilib)
+    vcam: str = "none"  # a virtual camera: "auto" (the first v4l2loopback device) or a DEVICE (the vcam extra)
 
 
 @dataclass(frozen=True)

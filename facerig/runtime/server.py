@@ -42,7 +42,7 @@ from facerig.render.renderer import head_pivot, pose_matrix
 from facerig.runtime.config import ENDPOINTS, EndpointsConfig, ServeConfig
 from facerig.runtime.view import ServerView
 from facerig.show.show import Show
-from facerig.sinks.base import Frame, Sink, Topology
+from facerig.sinks.base import Frame, Sink, SinkUnavailable, Topology
 from facerig.wire.arkit_map import mapping_for_head
 
 log = logging.getLogger(__name__)
@@ -87,6 +87,7 @@ class Server:
         self.preparer = Preparer(self.compositor, {n: ExactSource(m, self.compositor, n) for n, m in self.models.items()})
         self.controllers: list[Controller] = []
         self.sinks: list[Sink] = []
+        self.outputs_off: dict[str, str] = {}  # optional outputs left off at start (no runtime): why
         self.renderer = None
         # The show folder (presets, clips, cues, takes); a show.toml with errors stops the start here.
         self.show: Show | None = None if config.show == "none" else Show(
@@ -134,7 +135,8 @@ class Server:
             self._start_grids(wait_for_grids)
             topology = Topology(self.head.triangles, self.head.uvs)
             # Every [sinks] key (each sink reads its own) and the frame rate, which an encoder needs.
-            sink_opts = {**dataclasses.asdict(cfg.sinks), "fps": cfg.fps, "vmc_in": cfg.endpoints.vmc}
+            sink_opts = {**dataclasses.asdict(cfg.sinks), "fps": cfg.fps, "vmc_in": cfg.endpoints.vmc,
+                         "width": cfg.width, "height": cfg.height}
             target = self.control if self.show is None else self.show.tap(self.control)
             context = ControllerContext(target, self.status, show=self.show, view=self.view, learn=self.learn)
             if self.show is not None:
@@ -256,7 +258,12 @@ class Server:
         return source.grid if isinstance(source, GridSource) else None
 
     def _start_sink(self, sink: Sink) -> None:
-        sink.start()
+        try:
+            sink.start()
+        except SinkUnavailable as exc:  # an optional output whose runtime is absent: one line, serve on
+            log.warning("%s", exc)
+            self.outputs_off[sink.name] = str(exc)
+            return
         self.sinks.append(sink)
         log.info("sink %s on %s", sink.name, getattr(sink, "bound_endpoint", sink.endpoint))
 
@@ -482,6 +489,7 @@ class Server:
             "mixer": self.control.mixer_status(),
             "show": self.show.status() if self.show is not None else None,
             "plate": self.plate_info,
+            "outputs_off": dict(self.outputs_off),
         }
         with self._status_lock:
             self._status = status

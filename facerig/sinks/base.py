@@ -18,7 +18,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from facerig.errors import FacerigError
+
 log = logging.getLogger(__name__)
+
+
+class SinkUnavailable(FacerigError):
+    """Raised by ``_open`` of an optional output whose runtime is absent (no NDI library, no v4l2loopback
+    device): the server logs the message as one line, leaves that output off and serves on."""
 
 
 @dataclass(frozen=True, eq=False)
