@@ -2,7 +2,7 @@
 off, measured in one run (issues 11, 13 and 14).
 
 ``python -m facerig.tools.fps_campaign [--head DIR] [--frames N] [--rounds R] [--fps F | --unpaced]
-[--settings off,video,jpeg,sources,web,vmc_out,livelink_out] [--json FILE]``
+[--settings off,video,jpeg,sources,web,vmc_out,livelink_out,plate,ndi] [--json FILE]``
 
 Each round serves the head once per setting, in turn, through the real server (the one ``facerig serve``
 runs), and measures the same window of frames:
@@ -20,7 +20,12 @@ runs), and measures the same window of frames:
   the page's own count of preview frames drawn gives the preview's fps in the browser;
 - ``vmc_out``: plus ``--vmc-out 127.0.0.1:PORT`` (a VMC bundle per frame: the latents as 52 ARKit
   blendshapes, the head bone), with a receiver draining the datagrams as a marionette's socket;
-- ``livelink_out``: plus ``--livelink-out 127.0.0.1:PORT`` (a Live Link Face packet per frame), likewise.
+- ``livelink_out``: plus ``--livelink-out 127.0.0.1:PORT`` (a Live Link Face packet per frame), likewise;
+- ``plate``: plus ``--plate head`` (the face over the head's own plate, composited on the GL side; the
+  demo head's is its portrait): what it costs shows in the render stage (``render_ms_p50``);
+- ``ndi``: plus ``--ndi NAME`` (cyndilib, the ``ndi`` extra), with ``python -m facerig.tools.ndi_receive``
+  receiving in a process of its own on the same machine (NDI's unicast discovery on 127.0.0.1), so that
+  NDI compresses and sends every frame as it does for a mixer; its frames and fps are reported.
 
 VMC in is off in every setting (``facerig serve`` has it on by default; it costs nothing while nobody
 sends to it).
@@ -62,7 +67,7 @@ from facerig.tools.jack import private_jack
 
 log = logging.getLogger(__name__)
 
-SETTINGS = ("off", "video", "jpeg", "sources", "web", "vmc_out", "livelink_out")
+SETTINGS = ("off", "video", "jpeg", "sources", "web", "vmc_out", "livelink_out", "plate", "ndi")
 AVATAR_OUT = ("vmc_out", "livelink_out")
 CHROMIUM = "/usr/bin/chromium"
 SOURCE_PERIOD_S = {"osc": 1 / 60, "zmq_sub": 1 / 60, "midi": 1 / 100}
@@ -295,11 +300,13 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
     show_dir = _blink_show(Path(tempfile.mkdtemp(prefix="facerig-campaign-show-"))) if sources else None
     web = f"127.0.0.1:{free_port()}" if setting == "web" else "none"
     avatar = {key: f"127.0.0.1:{video_port}" if setting == key else "none" for key in AVATAR_OUT}
+    ndi_name = f"facerig-campaign-{os.getpid()}" if setting == "ndi" else "none"
     cfg = ServeConfig(
         fps=fps, status_interval_s=3600.0, show=str(show_dir) if show_dir else "none",
+        plate=_plate_for(head_dir) if setting == "plate" else "none",
         endpoints=EndpointsConfig(osc=osc, zmq_in=zmq_in, zmq_pull=pull, zmq_out=pub, web=web,
                                   midi="virtual" if sources and midi else "none", video_out=video_out,
-                                  vmc="none", **avatar),
+                                  vmc="none", ndi=ndi_name, **avatar),
         midi=MidiOptions(api="jack") if sources and midi else MidiOptions(),
     )
     head = load_head(head_dir or demo_head_path())
@@ -308,6 +315,7 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
     drain = _UDPDrain(video_port) if setting in ("video", *AVATAR_OUT) else None
     senders: list[_SourceSender] = []
     browser: _Browser | None = None
+    receiver: _NDIReceiver | None = None
     page0 = page1 = None
     if sources:
         senders = [_SourceSender("osc", osc), _SourceSender("zmq_sub", zmq_in)]
@@ -327,6 +335,8 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
             t.start()
         if setting == "web":
             browser = _page_open(server, f"http://{web}/")
+        if setting == "ndi":
+            receiver = _NDIReceiver(server, ndi_name)
         server.run(frames=warmup)  # subscribers connect, the encoder starts, grids are warm
         if browser is not None:
             page0 = browser.ask(PAGE_MARK)
@@ -349,6 +359,7 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
     finally:
         if browser is not None:
             browser.close()
+        ndi_received = receiver.close() if receiver is not None else None
         for t in threads:
             t.stop.set()
         for t in threads:
@@ -386,6 +397,17 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
             "bytes_per_frame": round((a1["bytes"] - a0["bytes"]) / max(sent, 1)),
             "map_encode_send_ms_p50": round(float(np.median(ms)), 3) if ms else None,
         }
+    if setting == "ndi":
+        n0, n1 = stats0.get("ndi"), stats1.get("ndi")
+        if n0 is None or n1 is None:
+            raise FacerigError(f"ndi: NDI out did not start ({status.get('outputs_off', {}).get('ndi')})")
+        ms = send_ms["ndi"]
+        out["ndi"] = {
+            "sent": n1["sent"] - n0["sent"], "failed": n1["failed"] - n0["failed"],
+            "queue_dropped": n1["queue_dropped"] - n0["queue_dropped"], "connections": n1["connections"],
+            "convert_send_ms_p50": round(float(np.median(ms)), 2) if ms else None,
+            "receiver_frames": (ndi_received or {}).get("frames"), "receiver_fps": (ndi_received or {}).get("fps"),
+        }
     if setting == "jpeg":
         j0, j1 = stats0["zmq"]["jpeg"], stats1["zmq"]["jpeg"]
         sizes = [jpeg_sub.payload_bytes[i] for i in jpeg_sub.in_window(seq0, seq1)]
@@ -413,7 +435,56 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
             "encode_ms_p50": web_stats.get("preview_encode_ms_p50"), "bad": web_stats.get("bad", 0),
         }
     out["publish_ms_p50"] = round(float(np.median(send_ms["zmq"])), 2) if send_ms.get("zmq") else None
+    out["render_ms_p50"] = status.get("stages_ms_p50", {}).get("render_ms")  # the GL draw (the plate's cost)
+    if setting == "plate":
+        out["plate"] = {"render_ms_p50": out["render_ms_p50"], "file": (status.get("plate") or {}).get("file")}
     return out
+
+
+class _NDIReceiver:
+    """``python -m facerig.tools.ndi_receive`` in a process of its own, connected before the window: the
+    server renders meanwhile (NDI sends only to a connected receiver), as ``_page_open`` does."""
+
+    def __init__(self, server: Any, name: str) -> None:
+        import subprocess
+
+        self.proc = subprocess.Popen([sys.executable, "-m", "facerig.tools.ndi_receive", name, "--ips", "127.0.0.1",
+                                      "--seconds", "3600"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        sink = next((s for s in server.sinks if s.name == "ndi"), None)
+        if sink is None:
+            self.close()
+            raise FacerigError(f"ndi: NDI out did not start ({server.outputs_off.get('ndi')})")
+        guard = time.monotonic() + 60.0  # a hang guard: discovery and connection take about a second
+        while sink.connections < 1 and time.monotonic() < guard and self.proc.poll() is None:
+            server.run(frames=15)
+        if sink.connections < 1:
+            self.close()
+            raise FacerigError("ndi: the receiver did not connect")
+
+    def close(self) -> dict[str, Any] | None:
+        """Stop the receiver; its summary (frames, fps), or None."""
+        import subprocess
+
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            out, _ = self.proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, _ = self.proc.communicate()
+        try:
+            return json.loads(out.strip().splitlines()[-1])
+        except (ValueError, IndexError):
+            return None
+
+
+def _plate_for(head_dir: Path | None) -> str:
+    """The plate setting's plate: the head's own ("head"), else the demo head's portrait as a file."""
+    from facerig.head import demo_head_path, load_head
+
+    if load_head(head_dir or demo_head_path()).plate_path is not None:
+        return "head"
+    return str(load_head(demo_head_path()).plate_path)
 
 
 def _page_open(server: Any, url: str) -> _Browser:
@@ -479,7 +550,8 @@ def table(result: dict[str, Any]) -> str:
         ratio = "-" if s.get("ratio") is None else f"{100 * s['ratio']:.1f}%"
         lines.append(f"{setting:12} {s['fps']:9.2f} {s['fps_rendered']:9.2f} {ratio:>7}")
     for x in result["runs"]:
-        extra = next((x[k] for k in ("video", "jpeg", "sources", "web", *AVATAR_OUT) if x.get(k)), {})
+        extra = next((x[k] for k in ("video", "jpeg", "sources", "web", *AVATAR_OUT, "plate", "ndi") if x.get(k)),
+                     {"render_ms_p50": x.get("render_ms_p50")})
         lines.append(f"  round {x['round']} {x['setting']:12} {x['fps']:7.2f} fps  "
                      + " ".join(f"{k}={v}" for k, v in extra.items()))
     return "\n".join(lines)

@@ -1,8 +1,8 @@
 """NDI out (--ndi) and the virtual camera (--vcam): the frame conversion, the one line at start where the
 runtime is absent (the server serves on without it), failures mid-run counted while the server keeps
 rendering (through stand-in modules), and the real libraries where they are installed: a real facerig
-serve's NDI source read back by a cyndilib receiver (NDI's unicast discovery on loopback), and a real
-v4l2loopback device where the machine has one."""
+serve's NDI source read back by python -m facerig.tools.ndi_receive in another process (cyndilib; NDI's
+unicast discovery on loopback), and a real v4l2loopback device where the machine has one."""
 
 from __future__ import annotations
 
@@ -11,12 +11,12 @@ import json
 import os
 import subprocess
 import sys
-import textwrap
 import types
 import uuid
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from facerig.errors import FacerigError
 from facerig.head import load_head
@@ -259,51 +259,19 @@ def test_vcam_failures_mid_run_are_counted_and_the_camera_reopened(monkeypatch):
 
 
 # -- the real libraries -----------------------------------------------------------------------------------
-RECEIVER = textwrap.dedent("""
-    import json, sys, time
-    import numpy as np
-    from cyndilib import Finder, Receiver, RecvColorFormat, RecvBandwidth, VideoRecvFrame, FrameType
-    name, deadline = sys.argv[1], time.monotonic() + float(sys.argv[2])
-    finder = Finder(); finder.open()
-    source = None
-    while source is None and time.monotonic() < deadline:
-        finder.wait_for_sources(0.5)
-        for n in finder.get_source_names():
-            if n.endswith("(" + name + ")"):
-                source = finder.get_source(n)
-    if source is None:
-        print(json.dumps({"error": "no source", "seen": finder.get_source_names()})); sys.exit(0)
-    receiver = Receiver(color_format=RecvColorFormat.RGBX_RGBA, bandwidth=RecvBandwidth.highest)
-    vf = VideoRecvFrame(); receiver.set_video_frame(vf); receiver.set_source(source)
-    frames, shape, mean = 0, None, None
-    while frames < 3 and time.monotonic() < deadline:
-        if receiver.receive(FrameType.video, 200) & FrameType.video:
-            frames += 1
-            w, h = vf.get_resolution()
-            data = np.frombuffer(memoryview(vf), np.uint8).copy()
-            pixels = data[: h * vf.get_line_stride()].reshape(h, -1)[:, : w * 4].reshape(h, w, 4)
-            shape, mean = [w, h], pixels[..., :3].reshape(-1, 3).mean(0).tolist()
-    print(json.dumps({"frames": frames, "size": shape, "mean_rgb": mean, "name": source.name}))
-    finder.close()
-""")
-
-
 @pytest.mark.gl
 @pytest.mark.skipif(not have("cyndilib"), reason="cyndilib is not installed (pip install 'facerig[ndi]')")
 def test_a_real_ndi_receiver_reads_a_served_source(synthetic_head, tmp_path):
     """facerig serve --ndi NAME, and a cyndilib receiver in another process finds it (NDI's unicast
     discovery on 127.0.0.1: no avahi needed) and decodes frames of the serve size showing the face."""
-    config = tmp_path / "ndi"
-    config.mkdir()
-    (config / "ndi-config.v1.json").write_text(json.dumps({"ndi": {"networks": {"ips": "127.0.0.1"}}}))
-    env = {**os.environ, "NDI_CONFIG_DIR": str(config)}
     name = f"facerig-test-{uuid.uuid4().hex[:8]}"
-    proc, osc, _ = start_server(synthetic_head, "--ndi", name, "--size", "64x48", "--midi", "none", "--show", "none",
-                                env=env)
+    proc, osc, _ = start_server(synthetic_head, "--ndi", name, "--size", "64x48", "--midi", "none", "--show", "none")
     try:
         assert wait_for(lambda: proc.poll() is not None or "ndi" in server_status_or_empty(osc).get("sinks", {}))
         assert proc.poll() is None, stop_server(proc)[1]
-        out = subprocess.run([sys.executable, "-c", RECEIVER, name, str(HANG_GUARD_S / 2)], env=env,
+        png = tmp_path / "ndi.png"
+        out = subprocess.run([sys.executable, "-m", "facerig.tools.ndi_receive", name, "--frames", "3", "--ips",
+                              "127.0.0.1", "--seconds", str(HANG_GUARD_S / 2), "--out", str(png)],
                              capture_output=True, text=True, timeout=HANG_GUARD_S)
         got = json.loads(out.stdout.strip().splitlines()[-1])
         status = server_status(osc)
@@ -311,7 +279,8 @@ def test_a_real_ndi_receiver_reads_a_served_source(synthetic_head, tmp_path):
         code, err = stop_server(proc)
     assert code == 0, err
     assert got.get("frames") == 3, (got, out.stderr[-2000:])
-    assert got["size"] == [64, 48] and got["name"].endswith(f"({name})")
+    assert got["size"] == [64, 48] and got["source"].endswith(f"({name})")
+    assert Image.open(png).size == (64, 48)
     r, g, b = got["mean_rgb"]
     assert min(r, g, b) > 20 and r > b  # the synthetic head's warm skin, not black or a test pattern
     ndi = status["sinks"]["ndi"]

@@ -1,6 +1,7 @@
 """The live-output fps campaign (``python -m facerig.tools.fps_campaign``) on the synthetic head, briefly:
 what its figures are made of (frames a subscriber received in the window, the video sink's encodes and
-datagrams a receiver got, the jpeg topic's frames), never how fast anything ran (SPEC §8)."""
+datagrams a receiver got, the jpeg topic's frames, the plate's render stage, NDI's frames at a receiver),
+never how fast anything ran (SPEC §8)."""
 
 from __future__ import annotations
 
@@ -11,10 +12,20 @@ from facerig.tools import fps_campaign
 pytestmark = pytest.mark.gl
 
 
+def _have_ndi() -> bool:
+    try:
+        import cyndilib  # noqa: F401
+    except (ImportError, OSError):
+        return False
+    return True
+
+
 def test_one_round_of_every_setting_reports_received_frames_and_what_each_output_did(synthetic_head):
-    res = fps_campaign.run(synthetic_head, frames=12, rounds=1, fps=30.0)
+    # ndi where cyndilib (the ndi extra) is installed; CI's bootstrap installs it
+    settings = tuple(s for s in fps_campaign.SETTINGS if s != "ndi" or _have_ndi())
+    res = fps_campaign.run(synthetic_head, frames=12, rounds=1, fps=30.0, settings=settings)
     runs = {r["setting"]: r for r in res["runs"]}
-    assert set(runs) == set(fps_campaign.SETTINGS) and set(res["summary"]) == set(fps_campaign.SETTINGS)
+    assert set(runs) == set(settings) and set(res["summary"]) == set(settings)
     for r in runs.values():
         assert r["frames"] == 12 and 0 < r["frames_received"] <= 12 and r["fps"] > 0
     video = runs["video"]["video"]
@@ -34,7 +45,13 @@ def test_one_round_of_every_setting_reports_received_frames_and_what_each_output
         out = runs[key][key]
         assert out["sent"] >= 11 and out["received_datagrams"] >= out["sent"] and out["refused"] == 0
         assert out["bytes_per_frame"] > 300
+    plate = runs["plate"]["plate"]  # the synthetic head has no plate: the demo head's portrait as a file
+    assert plate["file"].endswith("plate.png") and plate["render_ms_p50"] > 0
+    if "ndi" in runs:  # every frame sent to a receiver in another process, which received frames
+        ndi = runs["ndi"]["ndi"]
+        assert ndi["sent"] >= 11 and ndi["failed"] == 0 and ndi["connections"] >= 1 and ndi["receiver_frames"] > 0
     assert "jpeg" not in runs["off"] and "video" not in runs["off"] and "sources" not in runs["off"]
+    assert "plate" not in runs["off"] and runs["off"]["render_ms_p50"] > 0
     assert res["summary"]["off"]["ratio"] == 1.0
     text = fps_campaign.table(res)
     assert "vs off" in text and "video" in text and "jpeg" in text
