@@ -61,6 +61,13 @@ class SetSource:
 
 
 @dataclass(frozen=True)
+class Calibrate:
+    """``/facerig/calibrate [f seconds]``: the capture source records the performer's neutral and range."""
+
+    seconds: float | None = None
+
+
+@dataclass(frozen=True)
 class Reply:
     address: str
     args: tuple[Any, ...] = ()
@@ -74,7 +81,7 @@ class ShowCall:
     args: tuple[Any, ...] = ()
 
 
-Action = SetAxes | SetSmoothing | SetSource | Reply | ShowCall
+Action = SetAxes | SetSmoothing | SetSource | Calibrate | Reply | ShowCall
 
 
 class RouteError(ValueError):
@@ -114,6 +121,7 @@ class OSCRouter:
         self._globals: dict[str, Callable[[tuple[Any, ...]], Action]] = {
             "smoothing": self._smoothing,
             "source": self._source,
+            "calibrate": self._calibrate,
             "ping": lambda args: Reply(f"/{PREFIX}/pong"),
             "status": self._status_reply,
         }
@@ -172,6 +180,20 @@ class OSCRouter:
             return SetSource(check_source_name(args[0]))
         except ValueError as e:
             raise RouteError("bad_value", str(e)) from None
+
+    @staticmethod
+    def _calibrate(args: tuple[Any, ...]) -> Calibrate:
+        if len(args) > 1:
+            raise RouteError("wrong_arg_count", f"/{PREFIX}/calibrate takes 0 or 1 argument, got {len(args)}")
+        if not args:
+            return Calibrate()
+        try:
+            seconds = wire_control.check_number(args[0], "calibrate seconds")
+        except wire_control.ControlDecodeError as e:
+            raise RouteError(e.reason, e.detail) from None
+        if not 0 < seconds <= 60:
+            raise RouteError("bad_value", f"/{PREFIX}/calibrate: seconds must be in (0, 60], got {seconds}")
+        return Calibrate(seconds)
 
     def _status_reply(self, args: tuple[Any, ...]) -> Reply:
         try:
@@ -335,6 +357,12 @@ class OSCController(Controller):
                 self.context.target.set_priority(action.source)
             elif isinstance(action, ShowCall):
                 self._show_call(action)
+            elif isinstance(action, Calibrate):
+                hub = self.context.calibration
+                if hub is None or not hub.request(action.seconds):
+                    self.count_bad("no_capture", "/facerig/calibrate: facerig serve runs without --capture")
+                else:
+                    self.count("calibrate_requests")
             else:
                 self._reply(reply, action)
         if not groups:

@@ -386,7 +386,9 @@ class FaceTracker:
             why = "no landmarks" if lm is None else f"too few landmarks ({len(ids)} of {len(self.landmark_ids)})"
             return self._fail(why, prev)
 
-        frame = _Frame(frame_rgb, self.blur_sigma)
+        # The blurred frame and its gradients serve the intensity term and the first frame's appearance
+        # only; a landmark-only solve (intensity weight 0, the live path's lean frames) skips them.
+        frame = _Frame(frame_rgb, self.blur_sigma) if self.weights.intensity > 0 or self._samples is None else None
         if prev is None:
             try:
                 pose = initial_pose(self.model.mean, lm, self.camera, ids)
@@ -524,8 +526,8 @@ class FaceTracker:
         lm_basis = np.ascontiguousarray(np.moveaxis(model.basis[:, ids], 0, -1))  # (L, 3, K)
         w_lm = wts.landmark / max(len(ids), 1)
 
-        use_img = wts.intensity > 0 and self._samples is not None
-        nch = frame.channels
+        use_img = wts.intensity > 0 and self._samples is not None and frame is not None
+        nch = frame.channels if frame is not None else 3
         if use_img:
             vis = self._visible_samples(pose.apply(model.shape(c)))
             n_all = len(self._samples[0])

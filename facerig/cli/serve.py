@@ -36,6 +36,9 @@ ENDPOINT_FLAGS = {
            "pip install 'facerig[ndi]' (without it, one line at start and the rest serves) (default none)",
     "midi": "MIDI in: all (every input port, also ones plugged in later; the default), a port NAME, or virtual "
             "(a port called facerig that other programs send to); mapping in configs/midi.toml",
+    "capture": "live capture in: a camera (/dev/videoN or an index N), a video FILE (played at its own rate) or "
+               "another facerig's ZeroMQ frame stream tcp://HOST:PORT (facerig connects); its heavy work runs in a "
+               "process of its own (default none)",
 }
 
 
@@ -65,6 +68,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "alone) or DEVICE (e.g. /dev/video7); needs pip install 'facerig[vcam]' and, on Linux, "
                         "modprobe v4l2loopback (without either, one line at start and the rest serves); 'none' "
                         "disables (default)")
+    s.add_argument("--capture-mode", choices=("encoder", "landmarks"),
+                   help="how --capture drives the face: encoder (the head's region encoders: the performer the head "
+                        "was trained on; the default) or landmarks (any performer: ARKit coefficients from the "
+                        "landmarks, through the head's ARKit mapping)")
+    s.add_argument("--capture-loop", action="store_true", help="a --capture video file starts again at its end")
     return s
 
 
@@ -104,6 +112,13 @@ def serve_config(args: argparse.Namespace):
 
         check_device(endpoints.vcam)
     changes = {"endpoints": endpoints}
+    if getattr(args, "capture_mode", None) or getattr(args, "capture_loop", False):
+        capture = cfg.capture
+        if args.capture_mode:
+            capture = dataclasses.replace(capture, mode=args.capture_mode)
+        if args.capture_loop:
+            capture = dataclasses.replace(capture, loop=True)
+        changes["capture"] = capture
     if args.fps is not None:
         changes["fps"] = args.fps
     if args.size is not None:
@@ -126,7 +141,13 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = serve_config(args)
     head = load_head(cfg.head or demo_head_path())
-    server = Server(cfg, head, Registry())
+    capture_worker = None
+    if cfg.endpoints.capture != "none":  # FaceMesh and PyAV are the capture extra's: one line when missing
+        from facerig.capture.facemesh import require_capture
+        from facerig.capture.live import run_worker as capture_worker
+
+        require_capture()
+    server = Server(cfg, head, Registry(), capture_worker=capture_worker)
 
     def _stop(signum, _frame):
         log.info("%s: shutting down", signal.Signals(signum).name)

@@ -104,6 +104,7 @@ class ControllerContext:
     show: ShowTarget | None = None  # None: no show folder; show commands are counted as unavailable
     view: ViewSource | None = None  # frames and manifolds for a page (None: a runtime without one)
     learn: Any = None  # facerig.control.midimap.LearnHub: MIDI learn asked for by another controller (a page)
+    calibration: Any = None  # facerig.control.calibration.CalibrationHub: /facerig/calibrate for the capture source
 
 
 class Controller(ABC):

@@ -5,6 +5,7 @@ Loaded from TOML by :func:`facerig.config.from_table`, which names the file and 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ ENDPOINTS: dict[str, tuple[str, str | None]] = {
     "vcam": (SINKS, "vcam"),
     "web": (CONTROLLERS, "web"),
     "midi": (CONTROLLERS, "midi"),
+    "capture": (CONTROLLERS, "capture"),
 }
 
 
@@ -52,6 +54,7 @@ class EndpointsConfig:
     livelink_out: str = "none"  # Live Link Face packets out, HOST:PORT (Unreal listens on 11111)
     ndi: str = "none"  # NDI video out: the source NAME receivers list (the ndi extra: cyndilib)
     vcam: str = "none"  # a virtual camera: "auto" (the first v4l2loopback device) or a DEVICE (the vcam extra)
+    capture: str = "none"  # live capture in: a camera (/dev/videoN, N), a video file, a ZeroMQ frame stream tcp://...
 
 
 @dataclass(frozen=True)
@@ -157,6 +160,42 @@ class SinkOptions:
 
 
 @dataclass(frozen=True)
+class CaptureOptions:
+    """``[capture]``: the live capture source (``--capture SOURCE``); README, "Live capture"."""
+
+    mode: str = "encoder"  # "encoder" (the head's region encoders) | "landmarks" (any performer; --capture-mode)
+    loop: bool = False  # a video file starts again at its end (--capture-loop)
+    calibration: str = ""  # calibration file; "" = the show folder's capture-calibration.json
+    calibration_s: float = 3.0  # /facerig/calibrate without an argument records this long
+    hold_s: float = 0.5  # no face: the last values hold this long ...
+    ease_s: float = 1.0  # ... then ease to the head's neutral over this long
+    intensity_every: int = 4  # encoder mode: the tracker's intensity term every N-th frame (0: never)
+    iterations: int = 4  # tracker Gauss-Newton iterations per frame
+    fov_y_deg: float = 30.0  # the camera's assumed vertical field of view
+    max_size: int = 640  # frames are scaled down to at most this on their longer side
+    torch_threads: int = 1  # the capture process's torch threads
+    zbuffer_size: int = 160  # encoder mode: the visibility z-buffer's size across, in pixels
+    queue_size: int = 4  # results queued from the capture process (newest wins)
+
+    def validate(self) -> None:
+        if self.mode not in ("encoder", "landmarks"):
+            raise ValueError("mode: must be encoder or landmarks")
+        for name in ("calibration_s", "hold_s", "ease_s"):
+            if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
+                raise ValueError(f"{name}: must be a finite number >= 0")
+        if self.intensity_every < 0:
+            raise ValueError("intensity_every: must be >= 0")
+        if not 1 <= self.iterations <= 50:
+            raise ValueError("iterations: must be between 1 and 50")
+        if not 1.0 <= self.fov_y_deg <= 170.0:
+            raise ValueError("fov_y_deg: must be between 1 and 170")
+        if self.max_size < 64:
+            raise ValueError("max_size: must be at least 64")
+        if self.torch_threads < 1 or self.zbuffer_size < 16 or self.queue_size < 1:
+            raise ValueError("torch_threads and queue_size: at least 1; zbuffer_size: at least 16")
+
+
+@dataclass(frozen=True)
 class RenderOptions:
     samples: int = 4  # MSAA samples (0 or 1 turns it off)
     background: tuple[float, float, float] = (0.08, 0.08, 0.09)
@@ -192,6 +231,7 @@ class ServeConfig:
     osc: OSCOptions = field(default_factory=OSCOptions)
     midi: MidiOptions = field(default_factory=MidiOptions)
     web: WebOptions = field(default_factory=WebOptions)
+    capture: CaptureOptions = field(default_factory=CaptureOptions)
     sinks: SinkOptions = field(default_factory=SinkOptions)
     render: RenderOptions = field(default_factory=RenderOptions)
     blend: BlendOptions = field(default_factory=BlendOptions)

@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,7 @@ from facerig.compose.pipeline import (
     Preparer,
     grid_for,
 )
+from facerig.control.calibration import CalibrationHub
 from facerig.control.midimap import LearnHub
 from facerig.control.source import Controller, ControllerContext
 from facerig.control.state import ControlSnapshot, ControlState
@@ -70,7 +72,10 @@ class _Stats:
 class Server:
     """Loads the head and its plugins, then renders at a fixed rate until stopped."""
 
-    def __init__(self, config: ServeConfig, head: Head, registry: Registry) -> None:
+    def __init__(self, config: ServeConfig, head: Head, registry: Registry,
+                 capture_worker: Callable[..., None] | None = None) -> None:
+        """``capture_worker``: the capture process's entry point (``facerig.capture.live.run_worker``, which
+        the command passes: the runtime may not import the capture layer) for a ``--capture`` source."""
         self.config = config
         self.head = head
         self.registry = registry
@@ -101,6 +106,8 @@ class Server:
         # What a control page reads (frames, manifolds) and MIDI learn asked for from it.
         self.view = ServerView(self.models, self._grid, lambda name: name in self._grids_pending)
         self.learn = LearnHub()
+        self.calibration = CalibrationHub()  # /facerig/calibrate -> the capture source
+        self.capture_worker = capture_worker
         self._last_applied = 0
         self._next_update = 0.0
         self._next_log: float | None = None
@@ -138,7 +145,8 @@ class Server:
             sink_opts = {**dataclasses.asdict(cfg.sinks), "fps": cfg.fps, "vmc_in": cfg.endpoints.vmc,
                          "width": cfg.width, "height": cfg.height}
             target = self.control if self.show is None else self.show.tap(self.control)
-            context = ControllerContext(target, self.status, show=self.show, view=self.view, learn=self.learn)
+            context = ControllerContext(target, self.status, show=self.show, view=self.view, learn=self.learn,
+                                        calibration=self.calibration)
             if self.show is not None:
                 self.show.start()
             for key, (group, plugin) in ENDPOINTS.items():
@@ -190,7 +198,10 @@ class Server:
                  image.shape[1], image.shape[0], feather)
 
     def _arkit_opts(self, cls: type, options: dict[str, Any]) -> dict[str, Any]:
-        """``options`` plus the head's ARKit mapping for a plugin that asks for it (VMC, Live Link)."""
+        """``options`` plus the head's ARKit mapping for a plugin that asks for it (VMC, Live Link, capture),
+        and the capture process's entry point and the head folder for one that asks for those (capture)."""
+        if getattr(cls, "needs_capture_worker", False):
+            options = {**options, "capture_worker": self.capture_worker, "head_dir": str(self.head.root)}
         return {**options, "arkit_mapping": self.arkit} if getattr(cls, "needs_arkit_mapping", False) else options
 
     def _controller_options(self, key: str) -> dict[str, Any]:
@@ -203,6 +214,8 @@ class Server:
             return {**dataclasses.asdict(cfg.midi), "show_dir": "" if cfg.show == "none" else cfg.show}
         if key == "web":
             return dataclasses.asdict(cfg.web)
+        if key == "capture":  # the calibration file defaults to the show folder's
+            return {**dataclasses.asdict(cfg.capture), "show_dir": "" if cfg.show == "none" else cfg.show}
         return {}
 
     def _configure_compute(self) -> None:
