@@ -35,6 +35,21 @@ GAN 0.0104 / 0.0128; with it at 1e-2 from the start 0.0149 / 0.0148; at 1e-3 fro
 0.0159; eyes 0.0105 at epoch 20 before the GAN (1e-2) joined, 0.0179 at epoch 40 after.  The paper
 preset keeps it (weight 1e-2; ``adversarial_start`` delays it if wanted).
 
+The CPU recipe (issue 10: the one tuned on one clip at texture 256 did not carry over to other performers at
+the default 512).  ``residual_mean``: the decoder adds its output to the training frames' mean patch (in
+logits, at full resolution), so a run starts at the mean patch's error rather than at grey and the static
+detail (skin, lashes) stays as sharp as the frames even where the texture path works at a lower resolution.
+``work_texels`` 16,384 (a mouth of 247x199 is worked on at 142x114): a step costs a third of the full size's,
+which buys the steps; ``target_steps`` sizes the run by steps, not epochs, so a 200-frame and a 1,000-frame
+clip both finish in about the same time.  Batch 8 (batch norm's statistics over 4 frames were noisy), warm-up
+and cosine decay of the 1e-3 rate and gradient clipping at 1.0: the old recipe's single steps reached 10-60x
+their epoch's loss (KL 2,189, geometry 54 and 67); the KL weight ramps in over the first 10% of the steps.
+Where the VAE still trails PCA-20D on held-out frames: the last 15% of a clip differs from the training
+frames' mean mostly at low spatial frequencies (shading as the head turns: on d14's mouth 0.0267 of MAE, of
+which 0.0062 is left once a 17-texel box blur of the difference is removed; d3's eyes 0.0760 -> 0.0177).  Twenty
+linear components follow such drifts, two latent axes spent on expression cannot, and the run-time Poisson
+blend discards them anyway (it keeps the patch's gradients and takes its low frequencies from the head).
+
 Patches of any size are padded (edge replicate) to a multiple of ``2**blocks`` inside the network and
 cropped back; losses only see the real texels.  Vertices are normalised by the training frames' mean
 shape and one overall standard deviation.  After training, :meth:`VAERegionModel.fit_whitening` stores an
@@ -93,6 +108,20 @@ class VAEConfig:
     lr: float = 1e-4  # Adam learning rate, generator and discriminator (paper: 1e-4, default betas)
     batch_size: int = 4  # frames per step (per process under DDP) (paper: 4)
     epochs: int = 100  # passes over the training frames (paper: 100)
+    # The recipe that carries over to a new performer (issue 10; the module docstring says why).  Every
+    # default here is the behaviour of the models trained before these settings existed, so their saved
+    # configs, which lack the keys, load as they were trained; the presets switch them on.
+    residual_mean: bool = False  # decode the training frames' mean patch (full resolution) plus a residual
+    lr_schedule: str = "constant"  # "constant" or "cosine" (decay to 3% of lr over the run, after warm-up)
+    warmup_steps: int = 0  # linear learning-rate warm-up over this many steps
+    grad_clip: float = 0.0  # clip the generator's gradient norm to this (0: off)
+    kl_warmup: float = 0.0  # share of the steps over which the KL weight ramps up from 0
+    target_steps: int = 0  # >0: the number of epochs is chosen so the run has about this many steps
+    #                        (a clip of 200 frames and one of 1,000 cost the same); --epochs overrides it
+    amp: bool = False  # CUDA only: bfloat16 autocast for the forward passes (the paper preset)
+    min_frames: int = 2  # fewer training frames are refused: a 2-D manifold cannot be learned from them
+    min_gain: float = 0.0  # a run that does not reconstruct its training frames at least this share better
+    #                       than their mean patch learned nothing: train fails rather than write it (0: off)
 
     def validate(self) -> None:
         """Raise ValueError naming the first field out of range."""
@@ -121,6 +150,21 @@ class VAEConfig:
             raise ValueError(f"adversarial_start: expected a share of the epochs in [0, 1], got {self.adversarial_start!r}")
         if not (isinstance(self.lr, (int, float)) and 0 < self.lr < 1):
             raise ValueError(f"lr: expected a number in (0, 1), got {self.lr!r}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"lr_schedule: expected 'constant' or 'cosine', got {self.lr_schedule!r}")
+        for name in ("residual_mean", "amp"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+        for name in ("warmup_steps", "target_steps", "min_frames"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
+        if not (isinstance(self.grad_clip, (int, float)) and math.isfinite(self.grad_clip) and self.grad_clip >= 0):
+            raise ValueError(f"grad_clip: expected a finite number >= 0, got {self.grad_clip!r}")
+        if not (isinstance(self.min_gain, (int, float)) and 0 <= self.min_gain < 1):
+            raise ValueError(f"min_gain: expected a share in [0, 1), got {self.min_gain!r}")
+        if not (isinstance(self.kl_warmup, (int, float)) and 0 <= self.kl_warmup <= 1):
+            raise ValueError(f"kl_warmup: expected a share of the steps in [0, 1], got {self.kl_warmup!r}")
 
     @classmethod
     def preset(cls, name: str) -> VAEConfig:
@@ -152,14 +196,20 @@ class VAEConfig:
 
 
 PRESETS: dict[str, VAEConfig] = {
-    # The paper's network and schedule; widths capped so the VAE has ~9.6 M parameters (§6).
-    "paper": VAEConfig(),
-    # CPU: a few hundred frames of a 512-texture region (mouth ~250x200) in about 30 minutes on 2 cores;
-    # larger patches are worked on at 256x256 texels' worth.
-    # Adam at 1e-3: ten times the paper's rate, since a CPU run has a few thousand steps, not ~50,000.
+    # The paper's network and schedule; widths capped so the VAE has ~9.6 M parameters (§6).  On CUDA the
+    # forward passes run in bfloat16 autocast (``amp``): float16's range needs a loss scaler with a GAN and
+    # batch norm, bfloat16's does not.
+    "paper": VAEConfig(amp=True, min_frames=48, min_gain=0.1),
+    # CPU: any clip in about 12 minutes per region on 2 cores (about 2,500 steps of 8 frames, whatever the
+    # clip's length); the texture path works at 128x128 texels' worth (16,384) and adds the full-resolution
+    # mean patch, so static detail keeps its sharpness.  Adam at 1e-3 (ten times the paper's rate: a CPU run
+    # has a few thousand steps, not ~50,000), warmed up, cosine-decayed, gradients clipped; the KL term ramps
+    # in over the first 10% of the steps.  Why each: the module docstring.
     "cpu": VAEConfig(blocks=5, base_channels=16, max_channels=128, geometry_hidden=(256, 128), bottleneck=64,
-                     work_texels=65536, disc_channels=16, disc_max_channels=64, lr=1e-3, epochs=100,
-                     adversarial_weight=0.0, geometry_norm=False),
+                     work_texels=16384, disc_channels=16, disc_max_channels=64, lr=1e-3, batch_size=8,
+                     epochs=100, target_steps=2500, adversarial_weight=0.0, geometry_norm=False,
+                     residual_mean=True, lr_schedule="cosine", warmup_steps=100, grad_clip=1.0, kl_warmup=0.1,
+                     min_frames=48, min_gain=0.1),
     # Tests: seconds on a tiny synthetic region.
     "tiny": VAEConfig(blocks=3, base_channels=8, max_channels=16, geometry_hidden=(32,), bottleneck=16,
                       disc_channels=8, disc_max_channels=16, lr=1e-3, epochs=2),
@@ -289,6 +339,8 @@ def nets():
             outs = [*chans[::-1][1:], chans[0]]
             self.tex_dec = nn.Sequential(*[DecoderBlock(a, b, leak) for a, b in zip(chans[::-1], outs, strict=True)])
             self.to_rgb = nn.Conv2d(chans[0], 3, 3, padding=1)
+            if cfg.residual_mean:  # the training frames' mean patch as logits, set by VAERegionModel.create
+                self.register_buffer("mean_logit", torch.zeros(1, 3, *self.patch_shape))
             back = widths[::-1]  # geometry_hidden reversed, then 3V
             self.geo_dec = nn.Sequential(*[dense(a, b, leak, gn) for a, b in zip(back[:-2], back[1:-1], strict=True)],
                                          nn.Linear(back[-2], back[-1]))
@@ -317,6 +369,8 @@ def nets():
             x = self.to_rgb(x)[..., : self.work_shape[0], : self.work_shape[1]]
             if self.work_shape != self.patch_shape:
                 x = F.interpolate(x, size=self.patch_shape, mode="bilinear", align_corners=False)
+            if hasattr(self, "mean_logit"):
+                x = x + self.mean_logit
             return torch.sigmoid(x), self.geo_dec(g)
 
         def forward(self, patches, verts, sample: bool = True):
@@ -433,7 +487,21 @@ class VAERegionModel(RegionModel):
         std = float(np.sqrt(np.mean((vertices - mean) ** 2)))
         if not std > 1e-8:
             std = 1.0  # no motion at all: any scale will do
-        return cls(config, patches.shape[1:3], vertices.shape[1], mean, std, preset=preset)
+        model = cls(config, patches.shape[1:3], vertices.shape[1], mean, std, preset=preset)
+        if config.residual_mean:
+            model.set_mean_patch(patches)
+        return model
+
+    def set_mean_patch(self, patches: np.ndarray) -> None:
+        """Store the mean of ``(N, H, W, 3)`` patches (uint8, or float in [0, 1]) as the decoder's base
+        (``residual_mean``); the network decodes a residual over it, in logits."""
+        import torch
+
+        p = np.asarray(patches)
+        mean = p.reshape(-1, *p.shape[1:]).astype(np.float64).mean(0) / (255.0 if p.dtype == np.uint8 else 1.0)
+        mean = np.clip(mean, 1e-3, 1 - 1e-3)
+        logit = np.log(mean / (1 - mean)).transpose(2, 0, 1)[None].astype(np.float32)
+        self.net.mean_logit.copy_(torch.from_numpy(logit))
 
     def make_discriminator(self):
         """A fresh PatchGAN discriminator for this model's config (used only in training)."""
@@ -548,7 +616,7 @@ class VAERegionModel(RegionModel):
         if self.store_float16:
             for k, v in out.items():
                 if (v.ndim >= 2 and v.size >= _FLOAT16_MIN_VALUES and v.dtype == np.float32
-                        and np.abs(v).max() <= _FLOAT16_MAX):
+                        and k != "net.mean_logit" and np.abs(v).max() <= _FLOAT16_MAX):
                     out[k] = v.astype(np.float16)
         out["vertex_mean"] = self.vertex_mean
         out["latent_mean"] = self.latent_mean

@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import os
 import random
 import time
@@ -52,8 +53,10 @@ def train(cls: type[VAERegionModel], data: TrainingData, ctx: TrainingContext) -
     import torch
 
     plan = _plan(cls, data, ctx, torch.device(ctx.device))
+    _check_enough_frames(data, ctx, plan.cfg)
     nets = _build(cls, data, ctx, plan)
     batches = _batches(data, ctx, plan, nets)
+    _resolve_epochs(ctx, plan, batches)
     cfg, dist = plan.cfg, ctx.dist
     n_params = sum(p.numel() for p in nets.net.parameters())
     if dist.is_main:
@@ -86,6 +89,43 @@ def train(cls: type[VAERegionModel], data: TrainingData, ctx: TrainingContext) -
     if not dist.is_main:
         return None
     return _finish(data, ctx, plan, nets, batches, n_params, seconds, steps_run)
+
+
+
+
+def _check_enough_frames(data: TrainingData, ctx: TrainingContext, cfg: VAEConfig) -> None:
+    """The preset's ``min_frames`` (48 for cpu and paper: under 2 s of video cannot teach a 2-D manifold)."""
+    if len(data) < cfg.min_frames:
+        raise TrainingError(f"region {ctx.region!r}: {len(data)} training frames; the vae needs at least "
+                            f"{cfg.min_frames} (about 2 s of video with the region moving): prepare a longer "
+                            f"clip, or train pca, which fits any number of frames")
+
+
+def _resolve_epochs(ctx: TrainingContext, plan: _Plan, b: _Batches) -> None:
+    """``target_steps``: a fresh run without ``--epochs`` gets as many epochs as make about that many steps
+    (stored in the checkpoint's settings, so ``--resume`` keeps them)."""
+    cfg = plan.cfg
+    if cfg.target_steps and ctx.epochs is None and plan.start_epoch == 0:
+        epochs = max(1, round(cfg.target_steps / b.n_batches))
+        plan.cfg = dataclasses.replace(cfg, epochs=epochs)
+
+
+def lr_factor(cfg: VAEConfig, step: int, total: int) -> float:
+    """The learning rate's multiplier at ``step`` of ``total``: linear warm-up, then constant or cosine down
+    to 3%.  Without warm-up and decay, a 2-D bottleneck at 1e-3 threw single steps of 10-60x the epoch's
+    loss (KL 2,189, geometry 54 and 67 on a 512 texture)."""
+    f = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps else 1.0
+    if cfg.lr_schedule == "cosine":
+        t = min(max(step - cfg.warmup_steps, 0) / max(total - cfg.warmup_steps, 1), 1.0)
+        f *= 0.03 + 0.97 * 0.5 * (1.0 + math.cos(math.pi * t))
+    return f
+
+
+def kl_factor(cfg: VAEConfig, step: int, total: int) -> float:
+    """The KL weight's multiplier: 0 -> 1 over the first ``kl_warmup`` of the steps."""
+    if not cfg.kl_warmup:
+        return 1.0
+    return min(1.0, step / max(cfg.kl_warmup * total, 1.0))
 
 
 # -- resume or start ----------------------------------------------------------------------------------------
@@ -254,23 +294,35 @@ def _epoch(ctx: TrainingContext, plan: _Plan, nets: _Nets, b: _Batches, epoch: i
     if nets.gan:
         nets.disc.train()
     sums = dict.fromkeys(_LOSS_KEYS, 0.0)
+    totals: list[float] = []
+    total = cfg.epochs * b.n_batches
     for step in range(b.n_batches):
         idx = torch.as_tensor(order[step * b.batch : (step + 1) * b.batch])
         x = (b.x_all[idx].to(dev).float() / 255.0).contiguous()
         v = b.v_all[idx].to(dev)
-        tex, terms = vae_losses(cfg, nets.net_t, x, v)
+        global_step = epoch * b.n_batches + step
+        for opt in (nets.opt_g, nets.opt_d):
+            for group in (opt.param_groups if opt is not None else ()):
+                group["lr"] = cfg.lr * lr_factor(cfg, global_step, total)
+        with _autocast(cfg, dev):
+            tex, terms = vae_losses(cfg, nets.net_t, x, v)
+        tex, terms = tex.float(), {k: t.float() for k, t in terms.items()}
+        kl_w = cfg.kl_weight * kl_factor(cfg, global_step, total)
         loss_d = _discriminator_step(ctx, cfg, nets, x, tex, terms, epoch, step) if adversarial else None
-        loss_g = _generator_step(ctx, cfg, nets, tex, terms, loss_d, adversarial, epoch, step)
+        loss_g = _generator_step(ctx, cfg, nets, tex, terms, loss_d, adversarial, epoch, step, kl_w)
         now = {"total": loss_g, "discriminator": loss_d, **terms}
         vals = {k: float(now[k].detach()) if now.get(k) is not None else 0.0 for k in _LOSS_KEYS}
         for k in _LOSS_KEYS:
             sums[k] += vals[k]
+        totals.append(vals["total"])
         bar.update(1)
         bar.set_postfix(ep=f"{epoch + 1}/{cfg.epochs}", tex=f"{vals['texture']:.4f}", geo=f"{vals['geometry']:.4f}",
                         kl=f"{vals['kl']:.2f}", adv=f"{vals['adversarial']:.3f}", d=f"{vals['discriminator']:.3f}",
                         refresh=False)
     means = dist.mean([sums[k] / b.n_batches for k in _LOSS_KEYS])
-    return {"epoch": epoch + 1, **{k: m for k, m in zip(_LOSS_KEYS, means, strict=True)}}
+    # The worst single step against the epoch's median (issue 10: a sound recipe stays below 10).
+    spike = float(np.max(totals) / max(np.median(totals), 1e-12))
+    return {"epoch": epoch + 1, **{k: m for k, m in zip(_LOSS_KEYS, means, strict=True)}, "max_step_over_median": spike}
 
 
 def vae_losses(cfg: VAEConfig, net, x, v) -> tuple[Any, dict[str, Any]]:
@@ -303,11 +355,11 @@ def _discriminator_step(ctx: TrainingContext, cfg: VAEConfig, nets: _Nets, x, te
 
 
 def _generator_step(ctx: TrainingContext, cfg: VAEConfig, nets: _Nets, tex, terms: dict[str, Any], loss_d,
-                    adversarial: bool, epoch: int, step: int):
+                    adversarial: bool, epoch: int, step: int, kl_weight: float | None = None):
     """One optimiser step of the VAE: weighted reconstruction + KL (+ the adversarial term); its loss.
     Adds ``adversarial`` to ``terms`` when the discriminator is on."""
-    loss_g = (cfg.texture_weight * terms["texture"] + cfg.geometry_weight * terms["geometry"]
-              + cfg.kl_weight * terms["kl"])
+    kl_w = cfg.kl_weight if kl_weight is None else kl_weight
+    loss_g = (cfg.texture_weight * terms["texture"] + cfg.geometry_weight * terms["geometry"] + kl_w * terms["kl"])
     if adversarial:
         adv = _gan_loss(cfg.gan_loss, nets.disc_t(tex), True)
         terms["adversarial"] = adv
@@ -315,10 +367,25 @@ def _generator_step(ctx: TrainingContext, cfg: VAEConfig, nets: _Nets, tex, term
     _check_finite(ctx, epoch, step, terms, loss_d, loss_g)
     nets.opt_g.zero_grad(set_to_none=True)
     loss_g.backward()
+    if cfg.grad_clip:
+        import torch
+
+        torch.nn.utils.clip_grad_norm_(nets.net.parameters(), cfg.grad_clip)
     nets.opt_g.step()
     if adversarial:
         nets.opt_d.zero_grad(set_to_none=True)  # the generator's pass left gradients in D
     return loss_g
+
+
+def _autocast(cfg: VAEConfig, dev):
+    """bfloat16 autocast on CUDA where the preset asks (``amp``); a no-op elsewhere."""
+    import contextlib
+
+    import torch
+
+    if cfg.amp and dev.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 def _seed_all(seed: int) -> None:
@@ -378,6 +445,24 @@ def _val_losses(cfg: VAEConfig, net, val_x, val_v, dev) -> dict[str, float]:
             n += len(x)
     net.train()
     return {"val_texture": tex_sum / n, "val_geometry": geo_sum / n}
+
+
+def _learned(data: TrainingData, net, b: _Batches, dev, limit: int = 256) -> dict[str, float]:
+    """Texture MAE of the posterior-mean reconstruction on (up to ``limit``) training frames, beside the error
+    of their mean patch: what tells a model that learned from one that did not."""
+    import torch
+
+    pick = torch.as_tensor(np.linspace(0, len(data) - 1, min(limit, len(data))).round().astype(np.int64))
+    mean = torch.from_numpy(data.patches.reshape(len(data), -1).mean(0, dtype=np.float64)).float() / 255.0
+    mean = mean.reshape(data.patches.shape[1:]).permute(2, 0, 1).to(dev)
+    rec_sum = base_sum = 0.0
+    with torch.no_grad():
+        for i in range(0, len(pick), 16):
+            x = b.x_all[pick[i : i + 16]].to(dev).float() / 255.0
+            tex, _, _, _ = net(x, b.v_all[pick[i : i + 16]].to(dev), sample=False)
+            rec_sum += float((tex.float() - x).abs().mean()) * len(x)
+            base_sum += float((mean - x).abs().mean()) * len(x)
+    return {"texture": rec_sum / len(pick), "mean_patch_texture": base_sum / len(pick)}
 
 
 # -- checkpoint ---------------------------------------------------------------------------------------------
@@ -469,6 +554,13 @@ def _finish(data: TrainingData, ctx: TrainingContext, plan: _Plan, nets: _Nets, 
     the saved model."""
     cfg, model, history = plan.cfg, nets.model, nets.history
     nets.net.eval()
+    learned = _learned(data, nets.net, b, plan.device)
+    if cfg.min_gain and learned["texture"] > (1.0 - cfg.min_gain) * learned["mean_patch_texture"]:
+        raise TrainingError(
+            f"region {ctx.region!r}: after {nets.steps_done} steps the vae reconstructs its own training frames "
+            f"no better than their mean patch (texture MAE {learned['texture']:.4f} against "
+            f"{learned['mean_patch_texture']:.4f}): it learned nothing, so no model is written; the region may "
+            f"not move in this clip, or the clip is too short (the checkpoint {ctx.checkpoint_path} is kept)")
     model.fit_whitening(data.patches, data.vertices)
     model.to("cpu")
     epochs_run = cfg.epochs - plan.start_epoch
@@ -479,7 +571,8 @@ def _finish(data: TrainingData, ctx: TrainingContext, plan: _Plan, nets: _Nets, 
         "seconds_per_step": seconds / steps_run if steps_run else None,
         "seconds_per_epoch": seconds / epochs_run if epochs_run > 0 else None,
         "losses": history[-1] if history else None, "history": history,
-        "checkpoint": str(ctx.checkpoint_path), "seed": plan.seed,
+        "checkpoint": str(ctx.checkpoint_path), "seed": plan.seed, "learned": learned,
+        "max_step_over_median": max((h.get("max_step_over_median", 0.0) for h in history), default=None),
     })
     title = f"{ctx.region} ({ctx.plugin}, preset {plan.preset})"
 

@@ -20,8 +20,9 @@ DESCRIPTION = (
     "trained. pca and gplvm are fitted in one step (pca: 20 components, as the paper's baseline; --preset, "
     "--epochs and --resume do not apply); vae trains the paper's network with a checkpoint after every "
     "epoch in HEAD/.train/NAME/ (--resume continues it) and a loss curve in HEAD/regions/NAME/loss.png. "
-    "vae without --preset: 'cpu' on the CPU (about 30 minutes per region on 2 cores), 'paper' on CUDA (the "
-    "paper's settings: ~9.6 M parameters, batch 4, 100 epochs). "
+    "vae without --preset: 'cpu' on the CPU (about 2,500 steps: 10-15 minutes per region on 2 cores), "
+    "'paper' on CUDA (the paper's settings: ~9.6 M parameters, batch 4, 100 epochs, the adversarial term, "
+    "bfloat16 autocast). "
     "For several GPUs or nodes, launch it with torchrun: torchrun --nproc_per_node N -m facerig train ..."
 )
 
