@@ -15,7 +15,8 @@ from facerig import __version__
 from facerig.errors import FacerigError
 
 #: Subcommands in the order ``--help`` lists them; each is the module ``facerig.cli.<name>``.
-SUBCOMMANDS = ("serve", "tap", "send", "midi", "prepare", "train", "eval", "encode", "render", "bench", "plugins")
+SUBCOMMANDS = ("serve", "tap", "send", "midi", "calibrate", "prepare", "train", "map", "eval", "encode", "render", "bench",
+               "plugins")
 
 
 class _Parser(argparse.ArgumentParser):

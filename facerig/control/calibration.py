@@ -183,19 +183,20 @@ class Calibration:
 
 def calibrate(features: np.ndarray, head_ypr: np.ndarray | None = None,
               latents: Mapping[str, np.ndarray] | None = None, default: Calibration | None = None,
-              seconds: float = 0.0) -> Calibration:
+              seconds: float = 0.0, neutral_frames: int | None = None) -> Calibration:
     """A calibration from a range-of-motion window: ``features`` (N, F) of the frames with a face, in time
     order, their head poses (N, 3) and, in encoder mode, their latents {region: (N, D)}.
 
     The first :data:`NEUTRAL_FRACTION` of the frames (at least 1) is the neutral hold; the 1st and 99th
     percentiles over all frames are the range, except where an axis moved less than
-    :data:`MIN_SPAN_FRACTION` of ``default``'s span (that side keeps the default span)."""
+    :data:`MIN_SPAN_FRACTION` of ``default``'s span (that side keeps the default span).  ``neutral_frames``
+    overrides how many of the first frames are the neutral hold (a dataset: its first few frames)."""
     x = np.asarray(features, np.float64)
     if x.ndim != 2 or x.shape[1] != len(FEATURES) or len(x) < 3:
         raise ValueError(f"calibration needs at least 3 frames with a face, got {len(x) if x.ndim else 0}")
     if not np.isfinite(x).all():
         raise ValueError("calibration features hold NaN or infinity")
-    k = max(1, int(round(NEUTRAL_FRACTION * len(x))))
+    k = max(1, int(round(NEUTRAL_FRACTION * len(x))) if neutral_frames is None else min(neutral_frames, len(x)))
     neutral = np.median(x[:k], axis=0)
     base = default or Calibration.default(neutral)
     d_down, d_up = base.neutral - base.low, base.high - base.neutral

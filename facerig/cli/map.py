@@ -1,0 +1,34 @@
+"""``facerig map DATASET --head HEAD``: fit the head's ARKit coefficient <-> latent mapping on its dataset
+(:mod:`facerig.models.arkit_fit`).  Importing this module is light (argparse only)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from facerig.cli.argtypes import positive_float
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "map", help="fit a head's ARKit mapping on its dataset (for --capture-mode landmarks, VMC, Live Link)",
+        description="For every tracked frame of DATASET (as facerig prepare wrote it), estimate the ARKit "
+                    "coefficients the landmarks capture mode would from its FaceMesh landmarks, and encode its "
+                    "patches with HEAD's region models; fit both directions of the mapping per region and write "
+                    "HEAD/arkit_mapping.json (used by --capture-mode landmarks, VMC and Live Link in and out).")
+    p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset folder of the head's performer")
+    p.add_argument("--head", required=True, type=Path, help="head folder with trained region models")
+    p.add_argument("--ridge", type=positive_float, default=1e-3, help="ridge penalty (default 0.001)")
+    return p
+
+
+def run(args: argparse.Namespace, registry=None) -> int:
+    from facerig.models.arkit_fit import fit_head_mapping
+
+    mapping = fit_head_mapping(args.dataset, args.head, registry=registry, ridge=args.ridge)
+    for region, rep in mapping.fit.get("regions", {}).items():
+        r2 = rep.get("to_latents_r2", [])
+        print(f"{region}: coefficients -> latents R^2 {', '.join(f'{v:.2f}' for v in r2[:6])}"
+              f"{' ...' if len(r2) > 6 else ''}; {len(rep.get('to_coefficients_r2', {}))} coefficients out")
+    print(f"{mapping.fit['samples']} frames -> {mapping.source}")
+    return 0
