@@ -81,12 +81,14 @@ void main() {
     }
     vec3 c = texture(albedo, v_uv).rgb * shade;
     float alpha = feather > 0.0 ? smoothstep(0.0, feather, v_border) : 1.0;
-    f_color = vec4(c, alpha);
+    f_color = vec4(c * alpha, alpha);  // premultiplied: the plate goes under it after the resolve
 }
 """
 
 # The plate: one triangle that covers the viewport, the image's top row at the framebuffer's first row
-# (as the face's flipped projection puts it).
+# (as the face's flipped projection puts it).  It is drawn *under* the resolved face (blend: destination
+# + (1 - destination alpha) x plate), so it runs once per pixel, not per MSAA sample, and MSAA's partial
+# coverage at the face's edge composites as the alpha it is.
 PLATE_VERTEX_SHADER = """
 #version 330
 out vec2 v_uv;
@@ -326,22 +328,28 @@ class Renderer:
         v = np.asarray(vertices, dtype=np.float32)
         interleaved = np.concatenate([v, vertex_normals(v, self.triangles, np.float32)], axis=1)
         self.vbo.write(np.ascontiguousarray(interleaved, dtype=np.float32).tobytes())
-        self.fbo.use()
-        self.fbo.clear(*self.background, 1.0)
         ctx = self.ctx
-        if self.plate is not None:  # the plate first (no depth test, so no depth written), then the face over it
-            ctx.disable(ctx.DEPTH_TEST)
-            self.plate.use(1)
-            self.plate_program["plate"].value = 1
-            self.plate_vao.render(vertices=3)
-            ctx.enable(ctx.BLEND)
-            ctx.blend_func = ctx.SRC_ALPHA, ctx.ONE_MINUS_SRC_ALPHA
+        self.fbo.use()
+        if self.plate is None:
+            self.fbo.clear(*self.background, 1.0)
+        else:
+            self.fbo.clear(0.0, 0.0, 0.0, 0.0)  # nothing yet: the face's premultiplied alpha, then the plate
         ctx.enable(ctx.DEPTH_TEST)
         self.texture.use(0)
         self.program["albedo"].value = 0
         self.vao.render()
-        if self.plate is not None:
+        if self.plate is not None:  # resolve now, then the plate under the face, once per pixel
+            if self.samples:
+                ctx.copy_framebuffer(self.resolve, self.fbo)
+            self.resolve.use()
+            ctx.disable(ctx.DEPTH_TEST)
+            ctx.enable(ctx.BLEND)
+            ctx.blend_func = ctx.ONE_MINUS_DST_ALPHA, ctx.ONE
+            self.plate.use(1)
+            self.plate_program["plate"].value = 1
+            self.plate_vao.render(vertices=3)
             ctx.disable(ctx.BLEND)
+            ctx.enable(ctx.DEPTH_TEST)
         # Wait for the rasteriser here, so a timing of draw() is the rendering and one of read() the
         # resolve and copy (the readback would wait for it anyway: no throughput is lost).
         self.ctx.finish()
@@ -352,7 +360,7 @@ class Renderer:
 
         The returned array is reused by the next call unless ``out`` is given.
         """
-        if self.samples:
+        if self.samples and self.plate is None:  # with a plate draw() resolved already
             self.ctx.copy_framebuffer(self.resolve, self.fbo)
         target = self._pixels if out is None else out
         self.resolve.read_into(target, components=3, alignment=1)

@@ -50,7 +50,7 @@ def receive(name: str, seconds: float = 10.0, frames: int = 0, out: Path | None 
         vf = VideoRecvFrame()
         receiver.set_video_frame(vf)
         receiver.set_source(source)
-        count, first_t, last_t, size, mean, pixels = 0, None, None, None, None, None
+        count, first_t, last_t, size, mean, pixels, buf = 0, None, None, None, None, None, None
         while time.monotonic() < deadline and not stop[0] and not (frames and count >= frames):
             if not receiver.receive(FrameType.video, 200) & FrameType.video:
                 continue
@@ -58,9 +58,14 @@ def receive(name: str, seconds: float = 10.0, frames: int = 0, out: Path | None 
             first_t = now if first_t is None else first_t
             last_t, count = now, count + 1
             w, h = vf.get_resolution()
-            data = np.frombuffer(memoryview(vf), np.uint8)
-            pixels = data[: h * vf.get_line_stride()].reshape(h, -1)[:, : w * 4].reshape(h, w, 4)[..., :3].copy()
-            size, mean = [w, h], [round(float(c), 1) for c in pixels.reshape(-1, 3).mean(0)]
+            if buf is None or buf.size != vf.get_data_size():
+                buf = np.empty(vf.get_data_size(), np.uint8)
+            vf.fill_p_data(buf)  # copies the oldest buffered frame and frees its slot (else the buffer fills)
+            pixels = buf[: h * vf.get_line_stride()].reshape(h, -1)[:, : w * 4].reshape(h, w, 4)[..., :3]
+            size = [w, h]
+        if pixels is not None:
+            pixels = pixels.copy()
+            mean = [round(float(c), 1) for c in pixels.reshape(-1, 3).mean(0)]
         fps = (count - 1) / (last_t - first_t) if count > 1 and last_t > first_t else None
         if out is not None and pixels is not None:
             from PIL import Image
