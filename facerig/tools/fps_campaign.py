@@ -33,7 +33,8 @@ sends to it).
 A sender moves both regions' latents every 5 ms along a Lissajous path (ZeroMQ PUSH into the server's
 PULL), so every frame decodes and blends, as when a performer drives the face.  ``fps`` is the frames the
 frame subscriber received per second of the window (``fps_rendered`` the frames the server rendered);
-``ratio`` is a setting's median fps over the rounds divided by ``off``'s.  The settings alternate within
+``ratio`` is a setting's median fps over the rounds divided by ``off``'s, ``ratio_paired`` the median over the
+rounds of its fps over the same round's ``off`` (each window also notes the load average at its end).  The settings alternate within
 each round so a machine whose speed drifts (shared cores) weighs on all of them alike; compare figures
 only within one run.  Paced at ``--fps`` (default 30, as ``facerig serve``) the ratio says whether the
 output costs frames at the served rate; ``--unpaced`` renders as fast as it can and shows the headroom.
@@ -375,6 +376,7 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
         "setting": setting, "fps": round(received / wall, 2), "fps_rendered": round(rendered / wall, 2),
         "frames": rendered, "frames_received": received, "wall_s": round(wall, 3), "gl_renderer": gl,
         "late_frames": server.stats.late,
+        "load_1min": round(os.getloadavg()[0], 2),  # the machine's load average at the window's end
     }
     if setting == "video":
         v0, v1 = stats0["video"], stats1["video"]
@@ -536,23 +538,38 @@ def _rounds(head_dir: Path | None, frames: int, rounds: int, fps: float, setting
     if "off" in summary:
         for s in summary.values():
             s["ratio"] = round(s["fps"] / summary["off"]["fps"], 3) if summary["off"]["fps"] else None
+        # Paired: each round's fps over the same round's off, the median over the rounds.  On a machine
+        # whose other jobs come and go, a slow spell hits one round's settings alike more than one setting's
+        # rounds, so this is the steadier figure of the two.
+        off = {x["round"]: x["fps"] for x in runs if x["setting"] == "off"}
+        for setting, s in summary.items():
+            pairs = [x["fps"] / off[x["round"]] for x in runs if x["setting"] == setting and off.get(x["round"])]
+            s["ratio_paired"] = round(statistics.median(pairs), 3) if pairs else None
+    loads = [x["load_1min"] for x in runs]
     return {"fps_target": fps if fps < 1000 else "unpaced", "frames": frames, "rounds": rounds,
             "summary": summary, "runs": runs,
             "machine": {"cores": os.cpu_count(), "python": platform.python_version(),
-                        "gl_renderer": runs[0]["gl_renderer"] if runs else None}}
+                        "gl_renderer": runs[0]["gl_renderer"] if runs else None,
+                        "load_1min": {"min": min(loads), "median": statistics.median(loads), "max": max(loads)}
+                        if loads else None}}
 
 
 def table(result: dict[str, Any]) -> str:
     lines = [f"outputs and sources, {result['frames']} frames x {result['rounds']} rounds, fps target "
              f"{result['fps_target']} ({result['machine']['cores']} cores, {result['machine']['gl_renderer']})",
-             f"{'setting':12} {'fps recv':>9} {'rendered':>9} {'vs off':>7}"]
+             f"{'setting':12} {'fps recv':>9} {'rendered':>9} {'vs off':>7} {'paired':>7}"]
     for setting, s in result["summary"].items():
         ratio = "-" if s.get("ratio") is None else f"{100 * s['ratio']:.1f}%"
-        lines.append(f"{setting:12} {s['fps']:9.2f} {s['fps_rendered']:9.2f} {ratio:>7}")
+        paired = "-" if s.get("ratio_paired") is None else f"{100 * s['ratio_paired']:.1f}%"
+        lines.append(f"{setting:12} {s['fps']:9.2f} {s['fps_rendered']:9.2f} {ratio:>7} {paired:>7}")
+    load = result["machine"].get("load_1min")
+    if load:
+        lines.append(f"load average (1 min) at the windows' ends: {load['min']:.2f} .. {load['max']:.2f}, "
+                     f"median {load['median']:.2f}")
     for x in result["runs"]:
         extra = next((x[k] for k in ("video", "jpeg", "sources", "web", *AVATAR_OUT, "plate", "ndi") if x.get(k)),
                      {"render_ms_p50": x.get("render_ms_p50")})
-        lines.append(f"  round {x['round']} {x['setting']:12} {x['fps']:7.2f} fps  "
+        lines.append(f"  round {x['round']} {x['setting']:12} {x['fps']:7.2f} fps  load {x['load_1min']:.2f}  "
                      + " ".join(f"{k}={v}" for k, v in extra.items()))
     return "\n".join(lines)
 

@@ -52,6 +52,7 @@ def test_one_round_of_every_setting_reports_received_frames_and_what_each_output
         assert ndi["sent"] >= 11 and ndi["failed"] == 0 and ndi["connections"] >= 1 and ndi["receiver_frames"] > 0
     assert "jpeg" not in runs["off"] and "video" not in runs["off"] and "sources" not in runs["off"]
     assert "plate" not in runs["off"] and runs["off"]["render_ms_p50"] > 0
-    assert res["summary"]["off"]["ratio"] == 1.0
+    assert res["summary"]["off"]["ratio"] == 1.0 and res["summary"]["off"]["ratio_paired"] == 1.0
+    assert all(r["load_1min"] >= 0 for r in runs.values()) and res["machine"]["load_1min"]["max"] >= 0
     text = fps_campaign.table(res)
     assert "vs off" in text and "video" in text and "jpeg" in text
