@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -39,6 +37,7 @@ import numpy as np
 
 from facerig.errors import FacerigError
 from facerig.wire import arkit
+from facerig.wire.jsonfile import write_json_atomic
 
 FORMAT = "facerig-capture-calibration"
 VERSION = 1
@@ -214,18 +213,7 @@ def calibrate(features: np.ndarray, head_ypr: np.ndarray | None = None,
 
 def save_calibration(cal: Calibration, path: str | Path) -> Path:
     """Write ``cal`` to ``path`` atomically (its folder is created)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(cal.to_json(), f, indent=1)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_json_atomic(path, cal.to_json())
 
 
 def load_calibration(path: str | Path) -> Calibration:

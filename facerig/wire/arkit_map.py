@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +39,7 @@ import numpy as np
 
 from facerig.errors import FacerigError
 from facerig.wire import arkit
+from facerig.wire.jsonfile import write_json_atomic
 
 FILE_NAME = "arkit_mapping.json"
 FORMAT = "facerig-arkit-mapping"
@@ -294,18 +293,7 @@ def load_mapping(path: str | Path, region_dims: Mapping[str, int] | None = None)
 
 def save_mapping(mapping: ArkitMapping, path: str | Path) -> Path:
     """Write the file atomically (a temporary file beside it, then a rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(mapping.to_json(), f, indent=1)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_json_atomic(path, mapping.to_json())
 
 
 def mapping_for_head(head_root: str | Path, region_dims: Mapping[str, int]) -> ArkitMapping:
