@@ -17,8 +17,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from facerig import ControlEvent, Controller, ControllerContext, FacerigError
-from facerig.control.source import parse_host_port
+from facerig import ControlEvent, Controller, ControllerContext
 from facerig.control.state import HEAD
 from facerig.wire.arkit_map import ArkitMapping, default_mapping
 
@@ -74,29 +73,11 @@ class UDPInput(Controller):
 
     # -- lifecycle -----------------------------------------------------------------------------------------
     def _open(self) -> None:
-        try:
-            host, port = parse_host_port(self.endpoint, self.flag)
-        except ValueError as e:
-            raise FacerigError(str(e)) from None
-        try:
-            info = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE)[0]
-        except socket.gaierror as e:
-            raise self._fail("resolve", host, port, str(e.strerror)) from None
-        sock = socket.socket(info[0], socket.SOCK_DGRAM)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.rcvbuf)
-            sock.bind(info[4])
-        except OSError as e:
-            sock.close()
-            raise self._fail("bind UDP", host, port, e.strerror or str(e)) from None
-        sock.settimeout(POLL_S)
+        host, port, family, sockaddr = self._resolve_udp()
+        sock = self._bind_udp(host, port, family, sockaddr, self.rcvbuf, POLL_S)
         self._sock = sock
         log.info("%s: listening on %s:%d (UDP); ARKit mapping: %s", self.name, host, sock.getsockname()[1],
                  self.mapping.source)
-
-    def _fail(self, what: str, host: str, port: int, err: str) -> FacerigError:
-        return FacerigError(f"{self.name}: cannot {what} {host}:{port}: {err}; choose another address with "
-                            f"{self.flag} HOST:PORT (or {self.flag} none)")
 
     def _run(self) -> None:
         sock = self._sock

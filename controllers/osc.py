@@ -29,9 +29,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from facerig import ControlEvent, Controller, ControllerContext, FacerigError
+from facerig import ControlEvent, Controller, ControllerContext
 from facerig.control.mixer import check_source_name
-from facerig.control.source import ShowError, parse_host_port
+from facerig.control.source import ShowError
 from facerig.control.state import HEAD
 from facerig.wire import control as wire_control
 from facerig.wire import osc as wire
@@ -396,29 +396,10 @@ class OSCController(Controller):
             self.count("replies")
 
     # -- lifecycle -----------------------------------------------------------------------------------------
-    def _fail(self, what: str, host: str, port: int, err: str) -> FacerigError:
-        return FacerigError(f"osc: cannot {what} {host}:{port}: {err}; choose another address with "
-                            f"{self.flag} HOST:PORT (or {self.flag} none)")
-
     def _open(self) -> None:
-        try:
-            host, port = parse_host_port(self.endpoint, self.flag)
-        except ValueError as e:
-            raise FacerigError(str(e)) from None
-        try:
-            info = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE)[0]
-        except socket.gaierror as e:
-            raise self._fail("resolve", host, port, str(e.strerror)) from None
-        family, sockaddr = info[0], info[4]
+        host, port, family, sockaddr = self._resolve_udp()
         for attempt in range(8):  # port 0: UDP picks a port, TCP may find it taken; try another
-            udp = socket.socket(family, socket.SOCK_DGRAM)
-            try:
-                udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.rcvbuf)
-                udp.bind(sockaddr)
-            except OSError as e:
-                udp.close()
-                raise self._fail("bind UDP", host, port, e.strerror or str(e)) from None
-            udp.settimeout(POLL_S)
+            udp = self._bind_udp(host, port, family, sockaddr, self.rcvbuf, POLL_S)
             bound = (sockaddr[0], udp.getsockname()[1], *sockaddr[2:])
             if not self.tcp_enabled:
                 break

@@ -9,6 +9,7 @@ sees it at start), ``_run`` (the receive loop, which must return soon after ``st
 from __future__ import annotations
 
 import logging
+import socket
 import threading
 from abc import ABC, abstractmethod
 from collections import Counter
@@ -17,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
 from facerig.control.state import ControlEvent
+from facerig.errors import FacerigError
 
 log = logging.getLogger(__name__)
 
@@ -186,6 +188,37 @@ class Controller(ABC):
         """Hand an event to the control state."""
         self.context.target.apply(event, at)
         self.count("applied")
+
+    # -- for UDP receivers (osc, vmc, livelink): one way to bind and to say why binding failed ----------
+    def _fail(self, what: str, host: str, port: int, err: str) -> FacerigError:
+        """A start-up failure naming the address and the flag that moves it."""
+        return FacerigError(f"{self.name}: cannot {what} {host}:{port}: {err}; choose another address with "
+                            f"{self.flag} HOST:PORT (or {self.flag} none)")
+
+    def _resolve_udp(self) -> tuple[str, int, int, tuple[Any, ...]]:
+        """The endpoint (``HOST:PORT``) resolved for a passive UDP socket: host, port, family, sockaddr."""
+        try:
+            host, port = parse_host_port(self.endpoint, self.flag)
+        except ValueError as e:
+            raise FacerigError(str(e)) from None
+        try:
+            info = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE)[0]
+        except socket.gaierror as e:
+            raise self._fail("resolve", host, port, str(e.strerror)) from None
+        return host, port, info[0], info[4]
+
+    def _bind_udp(self, host: str, port: int, family: int, sockaddr: tuple[Any, ...], rcvbuf: int,
+                  timeout: float) -> socket.socket:
+        """A UDP socket bound to ``sockaddr`` with ``rcvbuf`` and a receive ``timeout``; FacerigError if busy."""
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+            sock.bind(sockaddr)
+        except OSError as e:
+            sock.close()
+            raise self._fail("bind UDP", host, port, e.strerror or str(e)) from None
+        sock.settimeout(timeout)
+        return sock
 
 
 def parse_host_port(value: str, what: str) -> tuple[str, int]:
