@@ -228,6 +228,18 @@ def _names(path: Path, where: str, value: Any) -> tuple[int, ...]:
     return tuple(out)
 
 
+def _affine(path: Path, where: str, value: Any, names_key: str, dim: int,
+            names_are_rows: bool) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
+    """One direction of a region's map (``to_latents``: dim x names, ``to_coefficients``: names x dim):
+    its ARKit names, its matrix and its offset (one per matrix row), each checked where it stands."""
+    if not isinstance(value, dict):
+        raise _err(path, where, "must be a table")
+    names = _names(path, f"{where}.{names_key}", value.get(names_key))
+    rows, cols = (len(names), dim) if names_are_rows else (dim, len(names))
+    return (names, _matrix(path, f"{where}.matrix", value.get("matrix"), rows, cols),
+            _matrix(path, f"{where}.offset", [value.get("offset")], 1, rows)[0])
+
+
 def load_mapping(path: str | Path, region_dims: Mapping[str, int] | None = None) -> ArkitMapping:
     """Read and check a mapping file; errors name the file and the field.  ``region_dims`` (the head's
     regions and latent sizes) also checks that every region exists with that size."""
@@ -267,22 +279,12 @@ def load_mapping(path: str | Path, region_dims: Mapping[str, int] | None = None)
         kw: dict[str, Any] = {}
         fwd = entry.get("to_latents")
         if fwd is not None:
-            if not isinstance(fwd, dict):
-                raise _err(path, f"{at}.to_latents", "must be a table")
-            inputs = _names(path, f"{at}.to_latents.inputs", fwd.get("inputs"))
-            kw.update(inputs=inputs,
-                      to_latents=_matrix(path, f"{at}.to_latents.matrix", fwd.get("matrix"), dim, len(inputs)),
-                      latent_offset=_matrix(path, f"{at}.to_latents.offset", [fwd.get("offset")], 1, dim)[0])
+            kw["inputs"], kw["to_latents"], kw["latent_offset"] = _affine(
+                path, f"{at}.to_latents", fwd, "inputs", dim, names_are_rows=False)
         inv = entry.get("to_coefficients")
         if inv is not None:
-            if not isinstance(inv, dict):
-                raise _err(path, f"{at}.to_coefficients", "must be a table")
-            outputs = _names(path, f"{at}.to_coefficients.outputs", inv.get("outputs"))
-            kw.update(outputs=outputs,
-                      to_coefficients=_matrix(path, f"{at}.to_coefficients.matrix", inv.get("matrix"),
-                                              len(outputs), dim),
-                      coefficient_offset=_matrix(path, f"{at}.to_coefficients.offset", [inv.get("offset")],
-                                                 1, len(outputs))[0])
+            kw["outputs"], kw["to_coefficients"], kw["coefficient_offset"] = _affine(
+                path, f"{at}.to_coefficients", inv, "outputs", dim, names_are_rows=True)
         regions[name] = RegionMap(dim, **kw)
     fit = data.get("fit", {})
     try:
