@@ -22,7 +22,8 @@ runs), and measures the same window of frames:
   blendshapes, the head bone), with a receiver draining the datagrams as a marionette's socket;
 - ``livelink_out``: plus ``--livelink-out 127.0.0.1:PORT`` (a Live Link Face packet per frame), likewise;
 - ``plate``: plus ``--plate head`` (the face over the head's own plate, composited on the GL side; the
-  demo head's is its portrait): what it costs shows in the render stage (``render_ms_p50``);
+  demo head's is its portrait): what it costs shows in the GL stage (``gl_ms_p50``: draw, resolve and
+  read back per frame, in every setting);
 - ``ndi``: plus ``--ndi NAME`` (cyndilib, the ``ndi`` extra), with ``python -m facerig.tools.ndi_receive``
   receiving in a process of its own on the same machine (NDI's unicast discovery on 127.0.0.1), so that
   NDI compresses and sends every frame as it does for a mixer; its frames and fps are reported.
@@ -437,9 +438,15 @@ def measure(head_dir: Path | None, setting: str, frames: int, fps: float, warmup
             "encode_ms_p50": web_stats.get("preview_encode_ms_p50"), "bad": web_stats.get("bad", 0),
         }
     out["publish_ms_p50"] = round(float(np.median(send_ms["zmq"])), 2) if send_ms.get("zmq") else None
-    out["render_ms_p50"] = status.get("stages_ms_p50", {}).get("render_ms")  # the GL draw (the plate's cost)
+    out["render_ms_p50"] = status.get("stages_ms_p50", {}).get("render_ms")  # the GL draw
+    # The whole GL stage per frame, draw + resolve + read back (with a plate the resolve moves into the draw,
+    # before the plate pass), over the window's last frames: the plate's cost is the difference to off's.
+    stages = server.stats.stages
+    gl = [a + b for a, b in zip(list(stages["render_ms"])[-frames:], list(stages["readback_ms"])[-frames:],
+                                strict=True)]
+    out["gl_ms_p50"] = round(float(np.median(gl)), 2) if gl else None
     if setting == "plate":
-        out["plate"] = {"render_ms_p50": out["render_ms_p50"], "file": (status.get("plate") or {}).get("file")}
+        out["plate"] = {"gl_ms_p50": out["gl_ms_p50"], "file": (status.get("plate") or {}).get("file")}
     return out
 
 
@@ -568,7 +575,7 @@ def table(result: dict[str, Any]) -> str:
                      f"median {load['median']:.2f}")
     for x in result["runs"]:
         extra = next((x[k] for k in ("video", "jpeg", "sources", "web", *AVATAR_OUT, "plate", "ndi") if x.get(k)),
-                     {"render_ms_p50": x.get("render_ms_p50")})
+                     {"gl_ms_p50": x.get("gl_ms_p50")})
         lines.append(f"  round {x['round']} {x['setting']:12} {x['fps']:7.2f} fps  load {x['load_1min']:.2f}  "
                      + " ".join(f"{k}={v}" for k, v in extra.items()))
     return "\n".join(lines)

@@ -46,12 +46,12 @@ def test_one_round_of_every_setting_reports_received_frames_and_what_each_output
         assert out["sent"] >= 11 and out["received_datagrams"] >= out["sent"] and out["refused"] == 0
         assert out["bytes_per_frame"] > 300
     plate = runs["plate"]["plate"]  # the synthetic head has no plate: the demo head's portrait as a file
-    assert plate["file"].endswith("plate.png") and plate["render_ms_p50"] > 0
+    assert plate["file"].endswith("plate.png") and plate["gl_ms_p50"] > 0
     if "ndi" in runs:  # every frame sent to a receiver in another process, which received frames
         ndi = runs["ndi"]["ndi"]
         assert ndi["sent"] >= 11 and ndi["failed"] == 0 and ndi["connections"] >= 1 and ndi["receiver_frames"] > 0
     assert "jpeg" not in runs["off"] and "video" not in runs["off"] and "sources" not in runs["off"]
-    assert "plate" not in runs["off"] and runs["off"]["render_ms_p50"] > 0
+    assert "plate" not in runs["off"] and runs["off"]["gl_ms_p50"] > 0 and runs["off"]["render_ms_p50"] > 0
     assert res["summary"]["off"]["ratio"] == 1.0 and res["summary"]["off"]["ratio_paired"] == 1.0
     assert all(r["load_1min"] >= 0 for r in runs.values()) and res["machine"]["load_1min"]["max"] >= 0
     text = fps_campaign.table(res)
