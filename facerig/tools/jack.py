@@ -13,6 +13,7 @@ import os
 import shutil
 import signal
 import subprocess
+import tempfile
 import time
 from collections.abc import Iterator
 
@@ -40,16 +41,23 @@ def private_jack(name: str | None = None) -> Iterator[str]:
     if jackd is None:
         raise FacerigError("jackd is not installed (apt-get install jackd2)")
     name = name or f"facerig-{os.getpid()}"
+    # jackd's messages go to a file, never to a pipe: on a loaded machine the dummy backend reports an xrun
+    # per missed cycle ("ProcessGraphAsyncMaster: Process error"), and once an undrained pipe's 64 KB were
+    # full, jackd blocked in write(2) holding its engine lock, so every client's jack_client_close and
+    # every MIDI message waited forever (a test suite hung in RtMidiIn's destructor that way).
+    log = tempfile.TemporaryFile()
     proc = subprocess.Popen([jackd, "-n", name, "--no-realtime", "-d", "dummy", "-r", "48000", "-p", "256"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_die_with_parent)
+                            stdout=log, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
     sock = f"/dev/shm/jack_{name}_{os.getuid()}_0"
     guard = time.monotonic() + START_GUARD_S
     while not os.path.exists(sock) and proc.poll() is None and time.monotonic() < guard:
         time.sleep(0.02)
     if not os.path.exists(sock):
         proc.kill()
-        err = proc.communicate()[1]
+        proc.wait()
+        log.seek(0)
+        err = log.read().decode("utf-8", "replace")
+        log.close()
         raise FacerigError(f"jackd did not start: {err.strip()[-300:]}")
     old = {k: os.environ.get(k) for k in ("JACK_DEFAULT_SERVER", "JACK_NO_START_SERVER")}
     os.environ["JACK_DEFAULT_SERVER"] = name
@@ -68,3 +76,4 @@ def private_jack(name: str | None = None) -> Iterator[str]:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+        log.close()
