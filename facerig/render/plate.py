@@ -3,13 +3,14 @@
 A plate is a still image *at the head's camera*: its height is the camera's vertical field of view, so
 it is scaled to the output height and centred; a wider plate is cropped at the sides, a narrower one
 has its edge columns repeated (said once at start).  It is fitted to the output size once, on the CPU,
-and then drawn by the renderer as a background quad before the face (one textured quad per frame).
+and then drawn by the renderer under the resolved face (one full-screen textured triangle per frame,
+blended under the face's premultiplied alpha).
 
 The face's border is blended into it with a feathered alpha in *mesh* space: each vertex carries its
 distance along the mesh (as the camera sees the neutral face) from the mesh's outer border
 (:func:`border_distance`), interpolated per pixel, and the fragment shader's alpha is
 ``smoothstep(0, feather, distance)``.  So the blend costs
-nothing beyond the draw (no mask pass, no read back, no CPU work per frame), moves with the face (a
+nothing beyond that triangle (no mask pass, no extra read back, no CPU work per frame), moves with the face (a
 jaw that drops or a head that turns keeps its soft edge), and is as wide on a coarse mesh as on a
 dense one.  A screen-space alternative (a Poisson or Laplacian-pyramid blend of the read-back frame)
 would also match colours at the seam, but costs a solve per frame on the CPU; the demo head's plate is
