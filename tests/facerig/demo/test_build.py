@@ -127,8 +127,15 @@ def test_locate_is_exact_near_edges():
     np.testing.assert_array_equal(t, (pts.sum(1) > 4).astype(int))
 
 
-def test_dataset_from_the_virtual_capture_trains_vaes_into_the_head(tmp_path):
+def test_dataset_from_the_virtual_capture_trains_vaes_into_the_head(tmp_path, monkeypatch):
+    import dataclasses
+
+    from facerig_plugins import vae
+
     pytest.importorskip("mediapipe", reason="building the demo head needs mediapipe (FaceMesh)")
+    # The cpu preset's network (its tensors are what is stored as float16), on 14 frames for one epoch:
+    # its refusals of too few frames and of a run that learned nothing are beside this test's point.
+    monkeypatch.setitem(vae.PRESETS, "cpu", dataclasses.replace(vae.PRESETS["cpu"], min_frames=2, min_gain=0.0))
     pytest.importorskip("skimage", reason="building the demo head needs scikit-image (the astronaut photo)")
     from facerig.capture.dataset import Manifest, load_region_frames
     from facerig.demo.neural import train_demo_vae
