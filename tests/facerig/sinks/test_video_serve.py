@@ -46,7 +46,9 @@ def wait_for_frame(pub: str, seq: int) -> None:
         last = [-1]
 
         def seen() -> bool:
-            while sock.poll(50):
+            # Stop draining once the frame is seen: at 30 fps a frame comes every 33 ms, so a loop that
+            # waits for a 50 ms gap could drain for minutes (it did: 4-7 minutes per wait).
+            while last[0] < seq and sock.poll(50):
                 last[0] = stream.decode(sock.recv_multipart()).header["seq"]
             return last[0] >= seq
 
