@@ -198,9 +198,9 @@ sys.stdin.readline()
 
 
 @pytest.mark.skipif(os.environ.get("FACERIG_STRESS") != "1",
-                    reason="a stress run (FACERIG_STRESS=1): on 2 cores its two GIL-holding threads also starve the "
-                           "JACK dummy backend and the sender; it failed 3 of 6 runs and where the messages are "
-                           "lost is not established")
+                    reason="a stress run (FACERIG_STRESS=1): it failed 3 of 6 runs while jackd's log went to an "
+                           "undrained pipe (jackd blocked on it under load); 6 of 6 passed since the log goes to "
+                           "a file; opt-in until it has more runs behind it")
 def test_no_message_is_lost_or_doubled_while_another_thread_holds_the_gil(jack, tmp_path):
     """A Python callback on JACK's process thread (mido's ports always install one) lost and doubled
     messages while the receiving process's other thread held the GIL, as a render loop does; the reader
