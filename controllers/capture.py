@@ -90,8 +90,8 @@ class CaptureController(Controller):
         self.neutral.update({r: np.asarray(z, np.float64) for r, z in self.mapping.to_latents(np.zeros(arkit.COUNT)).items()
                              if r in dims})
         self.calibration = Calibration.default()
-        self._settings = {k: o[k] for k in ("intensity_every", "iterations", "fov_y_deg", "max_size", "torch_threads",
-                                            "zbuffer_size") if k in o}
+        self._settings = {k: o[k] for k in ("intensity_every", "iterations", "samples", "fov_y_deg", "max_size", "torch_threads",
+                                            "zbuffer_size", "encoder", "nice") if k in o}
         self._settings["mode"] = self.mode
         self._loop_video = bool(o.get("loop", False))
         self._mp = multiprocessing.get_context("spawn")
@@ -101,6 +101,7 @@ class CaptureController(Controller):
         self._restarts = 0
         self._next_start = 0.0
         self._state = "starting"
+        self._encoders: dict[str, str] = {}  # region -> "distilled" | "full", as the capture process reports
         self._worker_stats: dict[str, Any] = {}
         self._stages: dict[str, deque[float]] = {k: deque(maxlen=120) for k in STAGES}
         self._latency: deque[float] = deque(maxlen=120)  # capture stamp -> event, ms
@@ -188,7 +189,9 @@ class CaptureController(Controller):
                 self._state = "running"
             elif kind == "hello":
                 self._state = "running"
-                log.info("capture: process up (%s mode, regions %s)", payload.get("mode"), payload.get("regions"))
+                self._encoders = dict(payload.get("encoders") or {})
+                log.info("capture: process up (%s mode, regions %s%s)", payload.get("mode"), payload.get("regions"),
+                         "".join(f"; {r}: {e} encoder" for r, e in sorted(self._encoders.items())))
             elif kind == "error":
                 self._state = "failed"
                 self.count_bad("capture_process", str(payload))
@@ -325,7 +328,7 @@ class CaptureController(Controller):
         w = self._worker_stats
         return {
             **super().stats(),
-            "mode": self.mode, "source": self.endpoint, "state": self._state,
+            "mode": self.mode, "source": self.endpoint, "state": self._state, "encoders": dict(self._encoders),
             "rate_hz": round(rate, 2),
             "processed_hz": w.get("rate_hz"),
             "frames": w.get("frames", 0), "dropped": w.get("dropped", 0),

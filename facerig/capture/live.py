@@ -23,6 +23,7 @@ result goes back through a bounded queue in which the newest wins.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -37,6 +38,7 @@ from facerig.errors import FacerigError
 log = logging.getLogger(__name__)
 
 MODES = ("encoder", "landmarks")
+ENCODERS = ("auto", "distilled", "full")
 STAGES = ("decode", "landmarks", "track", "patches", "encode")
 MAX_RMSE_FRACTION = 0.04  # as facerig encode / prepare: a solve whose landmark error is larger is no face
 DEPTH_TOLERANCE_MM = 3.0  # unwrap's visibility tolerance (as prepare's) per z-buffer pixel of stride
@@ -47,20 +49,34 @@ class LiveOptions:
     """The lean live path's settings (``[capture]`` in the serve config)."""
 
     mode: str = "encoder"  # "encoder" (the region models' encoders) | "landmarks" (coefficients -> mapping)
-    intensity_every: int = 4  # encoder mode: the tracker's intensity term every N-th frame (0: never)
+    intensity_every: int = 1  # encoder mode: the tracker's intensity term every N-th frame (0: never)
     iterations: int = 4  # Gauss-Newton iterations per frame (the offline tracker uses 10)
+    samples: int = 1000  # the intensity term's surface sample points (the offline tracker: 4000)
     fov_y_deg: float = 30.0  # the camera's assumed vertical field of view (as prepare and encode assume)
     max_size: int = 640  # frames larger than this on their longer side are scaled down before anything else
     torch_threads: int = 1  # the encoders' torch threads (the render loop has the other core)
     zbuffer_size: int = 160  # encoder mode: the visibility test's z-buffer is about this many pixels across
+    # encoder mode: "auto" (a region's distilled live encoder, HEAD/live/REGION, where one imitates its
+    # current model; else the full encoder), "distilled" (required: an error names the regions without),
+    # "full" (the region models' own encoders on the full patches, as facerig encode)
+    encoder: str = "auto"
+    # the capture process's niceness (os.nice): on a machine with as many busy threads as cores the render
+    # loop should win, and the capture take what is left (its rate drops first, not the frame rate)
+    nice: int = 5
 
     def validate(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode: must be one of {', '.join(MODES)}")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"encoder: must be one of {', '.join(ENCODERS)}")
+        if not 0 <= self.nice <= 19:
+            raise ValueError("nice: must be between 0 and 19")
         if self.intensity_every < 0:
             raise ValueError("intensity_every: must be >= 0")
         if not 1 <= self.iterations <= 50:
             raise ValueError("iterations: must be between 1 and 50")
+        if not 100 <= self.samples <= 20000:
+            raise ValueError("samples: must be between 100 and 20000")
         if not 1.0 <= self.fov_y_deg <= 170.0:
             raise ValueError("fov_y_deg: must be between 1 and 170")
         if self.max_size < 64:
@@ -118,8 +134,16 @@ class RegionUnwrap:
     covers, their triangles and barycentric weights) and the colours sampled by OpenCV's ``remap`` (all
     three channels in one pass; bilinear with the border repeated, as unwrap's ``map_coordinates``)."""
 
-    def __init__(self, uvmap: Any, roi: tuple[int, int, int, int], triangles: np.ndarray, static: np.ndarray) -> None:
+    def __init__(self, uvmap: Any, roi: tuple[int, int, int, int], triangles: np.ndarray, static: np.ndarray,
+                 stride: int = 1, phase: int = 0) -> None:
+        from facerig.capture.live_encoder import sample_grid
+
         tri_id, bary = uvmap.window(roi)
+        x, y, w, h = roi
+        static = static[y : y + h, x : x + w]
+        if stride > 1:  # a distilled encoder's coarse patch: every stride-th texel (live_encoder.subsample)
+            rows, cols = sample_grid(h, stride, phase)[:, None], sample_grid(w, stride, phase)[None, :]
+            tri_id, bary, static = tri_id[rows, cols], bary[rows, cols], static[rows, cols]
         self.shape = tri_id.shape
         self.sel = np.flatnonzero(tri_id.reshape(-1) >= 0)
         t = tri_id.reshape(-1)[self.sel]
@@ -128,8 +152,7 @@ class RegionUnwrap:
         self.corners = np.asarray(triangles, np.int64)[t]  # (n, 3) vertex ids
         self.tris, self.t_local = np.unique(t, return_inverse=True)  # the triangles this ROI uses
         self.tri_corners = np.asarray(triangles, np.int64)[self.tris]
-        x, y, w, h = roi
-        self.static = np.ascontiguousarray(static[y : y + h, x : x + w], np.float32)
+        self.static = np.ascontiguousarray(static, np.float32)
 
     def patch(self, frame: np.ndarray, vertices_cam: np.ndarray, normals: np.ndarray, camera: Any,
               zbuf: np.ndarray, tolerance: float) -> np.ndarray:
@@ -186,6 +209,8 @@ class LivePipeline:
             raise FacerigError(str(exc)) from None
         self.encoder = options.mode == "encoder"
         self.models: dict[str, Any] = {}
+        self.live_encoders: dict[str, Any] = {}
+        self.encoders: dict[str, str] = {}  # region -> "distilled" | "full" (encoder mode)
         if self.encoder:
             if not head.regions:
                 raise FacerigError(f"{head.root}: the head has no regions to encode")
@@ -196,7 +221,12 @@ class LivePipeline:
             tri_id, bary = rasterize(tex_px[head.triangles], tw, th)
             self.uvmap = UVMap(tw, tri_id, bary)
             static = head.texture.astype(np.float64) / 255.0
-            self.unwrappers = {r.name: RegionUnwrap(self.uvmap, r.roi, head.triangles, static) for r in head.regions}
+            self.live_encoders = self._live_encoders(options.encoder)
+            self.unwrappers = {}
+            for r in head.regions:
+                enc = self.live_encoders.get(r.name)
+                self.unwrappers[r.name] = RegionUnwrap(self.uvmap, r.roi, head.triangles, static,
+                                                       *((enc.stride, enc.phase) if enc else (1, 0)))
         self.neutral = head.vertices.astype(np.float64)
         self.basis = head.basis.astype(np.float64)
         self.face_size = float(np.linalg.norm(self.neutral.max(0) - self.neutral.min(0)))
@@ -206,6 +236,29 @@ class LivePipeline:
         self._size: tuple[int, int] | None = None
         self._tracked = 0
         self.facemesh = FaceMeshVideo()
+
+    def _live_encoders(self, choice: str) -> dict[str, Any]:
+        """The distilled encoders this pipeline uses, per region (``encoders`` says which runs where)."""
+        from facerig.capture.live_encoder import find_live_encoder
+
+        found: dict[str, Any] = {}
+        if choice == "full":
+            self.encoders = {r.name: "full" for r in self.head.regions}
+            return found
+        missing = []
+        for r in self.head.regions:
+            enc, why = find_live_encoder(self.head, r.name)
+            if enc is None:
+                missing.append(f"{r.name}: {why}")
+                self.encoders[r.name] = "full"
+            else:
+                found[r.name] = enc
+                self.encoders[r.name] = "distilled"
+        if missing and choice == "distilled":
+            raise FacerigError(f"{self.head.root}: encoder = distilled, but {'; '.join(missing)}")
+        for line in missing:
+            log.info("capture: full encoder for %s", line)
+        return found
 
     def _torch_threads(self) -> None:
         import sys
@@ -228,7 +281,7 @@ class LivePipeline:
             stddev = np.maximum(np.linalg.norm(head.basis.reshape(k, -1), axis=1), 1e-9) if k else np.ones(0)
             self.camera = PinholeCamera.from_fov(width, height, self.options.fov_y_deg)
             self._tracker = FaceTracker(head.vertices, head.basis, stddev, head.triangles, self.camera,
-                                        iterations=self.options.iterations)
+                                        iterations=self.options.iterations, max_samples=self.options.samples)
             self._size = (width, height)
             self._tracked = 0
         return self._tracker
@@ -287,8 +340,11 @@ class LivePipeline:
             patch = self.unwrappers[spec.name].patch(frame, vc, normals, self.camera, zbuf, tolerance)
             inputs[spec.name] = (patch.astype(np.float32), shape[head.region_vertices[spec.name]].astype(np.float32))
         t1 = time.perf_counter()
-        latents = {name: [float(v) for v in np.asarray(self.models[name].encode(p, v), np.float64).reshape(-1)]
-                   for name, (p, v) in inputs.items()}
+        latents = {}
+        for name, (p, v) in inputs.items():
+            enc = self.live_encoders.get(name)
+            z = enc.encode(p, v) if enc is not None else self.models[name].encode(p, v)
+            latents[name] = [float(x) for x in np.asarray(z, np.float64).reshape(-1)]
         st["patches"] = (t1 - t0) * 1e3
         st["encode"] = (time.perf_counter() - t1) * 1e3
         return latents
@@ -328,6 +384,9 @@ def run_worker(source: str, head_dir: str, settings: dict[str, Any], loop: bool,
     counters = {"results_dropped": 0, "processed": 0, "no_face": 0}
     try:
         options = LiveOptions(**settings)
+        options.validate()
+        if options.nice and hasattr(os, "nice"):
+            os.nice(options.nice)
         pipeline = LivePipeline(head_dir, options)
     except Exception as exc:  # noqa: BLE001 - the parent logs it and keeps the show going
         _put_newest(results, ("error", f"{type(exc).__name__}: {exc}"))
@@ -335,7 +394,8 @@ def run_worker(source: str, head_dir: str, settings: dict[str, Any], loop: bool,
     reader = open_source(source, loop=loop, max_size=options.max_size)
     thread = threading.Thread(target=reader.run, args=(stop,), name="facerig-capture-reader", daemon=True)
     thread.start()
-    _put_newest(results, ("hello", {"mode": options.mode, "source": source, "regions": sorted(pipeline.models)}))
+    _put_newest(results, ("hello", {"mode": options.mode, "source": source, "regions": sorted(pipeline.models),
+                                    "encoders": pipeline.encoders}))
     rates: list[float] = []
     next_stats = time.monotonic()
     last_seq = -1

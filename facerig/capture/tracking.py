@@ -281,27 +281,49 @@ def initial_pose(
 # =======================================================================================================
 # The tracker
 # =======================================================================================================
+def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur per channel with the border repeated (scipy's ``gaussian_filter`` with ``mode="nearest"``
+    and its kernel radius ``int(4 * sigma + 0.5)``), by OpenCV where it is installed."""
+    radius = int(4.0 * sigma + 0.5)
+    try:
+        import cv2
+    except ImportError:
+        from scipy import ndimage
+
+        return ndimage.gaussian_filter(img, sigma=(sigma, sigma, 0), mode="nearest", truncate=radius / sigma)
+    out = cv2.GaussianBlur(img, (2 * radius + 1, 2 * radius + 1), sigmaX=sigma, sigmaY=sigma,
+                           borderType=cv2.BORDER_REPLICATE)
+    return out.reshape(img.shape)
+
+
 class _Frame:
     """A preprocessed frame: blurred RGB and its gradients, sampled together bilinearly."""
 
-    def __init__(self, rgb: np.ndarray, sigma: float):
-        from scipy import ndimage
-
+    def __init__(self, rgb: np.ndarray, sigma: float, box: tuple[int, int, int, int] | None = None):
+        # ``box`` (x0, y0, x1, y1): only that part of the frame is prepared (the face's, from the previous
+        # frame); a point outside it counts as outside the image.  float32 (samples are blended in float64): the blur and gradients of a 512 x 512 frame took
+        # ~65 ms in float64 with scipy, ~15 ms so, and differ by < 3e-7.
         img = np.asarray(rgb)
-        img = img.astype(np.float64) / 255.0 if img.dtype == np.uint8 else img.astype(np.float64)
+        img = img.astype(np.float32) * np.float32(1 / 255) if img.dtype == np.uint8 else img.astype(np.float32)
         if img.ndim == 2:
             img = img[..., None]
-        img = img[..., :3]
+        self.ox = self.oy = 0
+        if box is not None:
+            x0, y0, x1, y1 = box
+            img = img[y0:y1, x0:x1]
+            self.ox, self.oy = x0, y0
+        img = np.ascontiguousarray(img[..., :3])
         if sigma > 0:
-            img = ndimage.gaussian_filter(img, sigma=(sigma, sigma, 0), mode="nearest")
+            img = _blur(img, sigma)
+        h, w, c = img.shape
+        self.channels = c
+        self.height, self.width = h, w
         gy, gx = np.gradient(img, axis=(0, 1))
-        self.channels = img.shape[2]
-        self.height, self.width = img.shape[:2]
-        self.stack = np.ascontiguousarray(np.concatenate([img, gx, gy], axis=2)).reshape(-1, 3 * self.channels)
+        self.stack = np.concatenate([img, gx, gy], axis=2).reshape(-1, 3 * c)
 
     def sample(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 2) pixel positions -> ((N, 3C) colour, d/dx, d/dy; (N,) inside the image)."""
-        fx, fy = xy[:, 0] - 0.5, xy[:, 1] - 0.5
+        fx, fy = xy[:, 0] - (0.5 + self.ox), xy[:, 1] - (0.5 + self.oy)
         inside = (fx >= 0) & (fy >= 0) & (fx <= self.width - 1) & (fy <= self.height - 1)
         fx = np.clip(fx, 0, self.width - 1.000001)
         fy = np.clip(fy, 0, self.height - 1.000001)
@@ -388,7 +410,10 @@ class FaceTracker:
 
         # The blurred frame and its gradients serve the intensity term and the first frame's appearance
         # only; a landmark-only solve (intensity weight 0, the live path's lean frames) skips them.
-        frame = _Frame(frame_rgb, self.blur_sigma) if self.weights.intensity > 0 or self._samples is None else None
+        frame = None
+        if self.weights.intensity > 0 or self._samples is None:
+            box = self._face_box(prev, shape) if self._samples is not None else None
+            frame = _Frame(frame_rgb, self.blur_sigma, box)
         if prev is None:
             try:
                 pose = initial_pose(self.model.mean, lm, self.camera, ids)
@@ -421,6 +446,21 @@ class FaceTracker:
         return result
 
     # --------------------------------------------------------------------------------------------------
+    def _face_box(self, prev: TrackResult | None, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
+        """The part of the frame the intensity term can reach: the previous frame's projected mesh with a
+        margin for the motion since and the blur (None: the whole frame)."""
+        if prev is None or prev.vertices is None:
+            return None
+        px = self.camera.project_camera(np.asarray(prev.vertices, np.float64))
+        if not np.isfinite(px).all():
+            return None
+        lo, hi = px.min(0), px.max(0)
+        margin = max(24.0, 0.15 * float((hi - lo).max())) + 4.0 * self.blur_sigma + 2.0
+        h, w = shape[:2]
+        x0, y0 = int(max(0, np.floor(lo[0] - margin))), int(max(0, np.floor(lo[1] - margin)))
+        x1, y1 = int(min(w, np.ceil(hi[0] + margin))), int(min(h, np.ceil(hi[1] + margin)))
+        return None if x1 - x0 < 8 or y1 - y0 < 8 else (x0, y0, x1, y1)
+
     def _fail(self, reason: str, prev: TrackResult | None) -> TrackResult:
         self._previous = None
         k = self.model.n_coeffs

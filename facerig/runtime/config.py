@@ -169,17 +169,26 @@ class CaptureOptions:
     calibration_s: float = 3.0  # /facerig/calibrate without an argument records this long
     hold_s: float = 0.5  # no face: the last values hold this long ...
     ease_s: float = 1.0  # ... then ease to the head's neutral over this long
-    intensity_every: int = 4  # encoder mode: the tracker's intensity term every N-th frame (0: never)
+    intensity_every: int = 1  # encoder mode: the tracker's intensity term every N-th frame (0: never)
     iterations: int = 4  # tracker Gauss-Newton iterations per frame
+    samples: int = 1000  # the tracker's intensity term: surface sample points (the offline tracker: 4000)
     fov_y_deg: float = 30.0  # the camera's assumed vertical field of view
     max_size: int = 640  # frames are scaled down to at most this on their longer side
     torch_threads: int = 1  # the capture process's torch threads
     zbuffer_size: int = 160  # encoder mode: the visibility z-buffer's size across, in pixels
     queue_size: int = 4  # results queued from the capture process (newest wins)
+    # encoder mode: "auto" (a region's distilled live encoder from facerig distill where one matches its
+    # model, else the full one), "distilled" (required), "full" (the region models' own, as facerig encode)
+    encoder: str = "auto"
+    nice: int = 5  # the capture process's niceness: when the cores are busy the render loop wins, not the capture
 
     def validate(self) -> None:
         if self.mode not in ("encoder", "landmarks"):
             raise ValueError("mode: must be encoder or landmarks")
+        if self.encoder not in ("auto", "distilled", "full"):
+            raise ValueError("encoder: must be auto, distilled or full")
+        if not 0 <= self.nice <= 19:
+            raise ValueError("nice: must be between 0 and 19")
         for name in ("calibration_s", "hold_s", "ease_s"):
             if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
                 raise ValueError(f"{name}: must be a finite number >= 0")
@@ -187,6 +196,8 @@ class CaptureOptions:
             raise ValueError("intensity_every: must be >= 0")
         if not 1 <= self.iterations <= 50:
             raise ValueError("iterations: must be between 1 and 50")
+        if not 100 <= self.samples <= 20000:
+            raise ValueError("samples: must be between 100 and 20000")
         if not 1.0 <= self.fov_y_deg <= 170.0:
             raise ValueError("fov_y_deg: must be between 1 and 170")
         if self.max_size < 64:

@@ -2,7 +2,8 @@
 agreement of the live tracks with ``facerig encode``'s offline one.
 
     python -m facerig.tools.capture_campaign --out DIR [--seconds 20] [--clip FILE] [--head HEAD]
-        [--quality-head HEAD --quality-dataset DATASET --quality-clip FILE --quality-from N]
+        [--modes off,landmarks,encoder,encoder-full]
+        [--quality-head HEAD --quality-dataset DATASET --quality-clip FILE --quality-from N --quality-warmup 20]
 
 Speed: three ``facerig serve`` runs one after the other on the same machine (``--head``, default the demo
 head at its default region sizes: texture 512, eyes 320x102, mouth 247x199): the capture off, then
@@ -17,7 +18,8 @@ average before and after each run goes in the report (the machine is shared).
 Quality (with ``--quality-*``): a head trained on the first part of a clip (its dataset's train split),
 driven with the rest (frames from ``--quality-from``) through the live pipeline in both modes, in this
 process (the same :class:`facerig.capture.live.LivePipeline` the capture process runs, frame by frame in
-order, so every frame is processed) and compared per latent axis with ``facerig encode``'s offline track
+order, so every frame is processed; the tracker warmed up on the ``--quality-warmup`` frames before, as
+in a running show) and compared per latent axis with ``facerig encode``'s offline track
 of the same frames (Pearson correlation, on the axes whose offline track moves: standard deviation above
 0.2).  Landmarks mode uses the head's ``arkit_mapping.json`` (``facerig map``) and the calibration stored
 with it (the dataset performer's own).
@@ -64,7 +66,14 @@ def speed_run(head: Path | None, clip: Path | None, mode: str | None, seconds: f
     if head is not None:
         cmd += ["--head", str(head)]
     if mode is not None:
-        cmd += ["--capture", str(clip), "--capture-loop", "--capture-mode", mode]
+        base, _, encoder = mode.partition("-")  # "encoder-full": encoder mode with the full encoders
+        cmd += ["--capture", str(clip), "--capture-loop", "--capture-mode", base]
+        if encoder:
+            import tempfile
+
+            cfg = Path(tempfile.mkdtemp(prefix="facerig-campaign-")) / "serve.toml"
+            cfg.write_text(f'[capture]\nencoder = "{encoder}"\n')
+            cmd += ["--config", str(cfg)]
     load_before = os.getloadavg()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     sub = zmq.Context.instance().socket(zmq.SUB)
@@ -121,7 +130,7 @@ def speed_run(head: Path | None, clip: Path | None, mode: str | None, seconds: f
             "capture_hz": cap.get("rate_hz"), "processed_hz": cap.get("processed_hz"),
             "source_frames": cap.get("frames"), "source_dropped": cap.get("dropped"),
             "results_dropped": cap.get("results_dropped"), "no_face": cap.get("no_face", 0),
-            "stages_ms_p50": cap.get("stages_ms_p50"), "capture_to_event_ms_p50": cap.get("capture_to_event_ms_p50"),
+            "stages_ms_p50": cap.get("stages_ms_p50"), "encoders": cap.get("encoders"), "capture_to_event_ms_p50": cap.get("capture_to_event_ms_p50"),
             "latency_ms_p50": round(float(np.percentile(latency, 50)), 1) if latency else None,
             "latency_ms_p90": round(float(np.percentile(latency, 90)), 1) if latency else None,
             "latency_samples": len(latency),
@@ -129,11 +138,15 @@ def speed_run(head: Path | None, clip: Path | None, mode: str | None, seconds: f
     return out
 
 
-def quality(head: Path, dataset: Path, clip: Path, start: int) -> dict[str, Any]:
-    """Live tracks (both modes) of ``clip``'s frames from ``start`` against ``facerig encode``'s offline one."""
+def quality(head: Path, dataset: Path, clip: Path, start: int, warmup: int = 20) -> dict[str, Any]:
+    """Live tracks (both modes) of ``clip``'s frames from ``start`` against ``facerig encode``'s offline one.
+
+    The live tracker first sees the ``warmup`` frames before ``start`` (not compared), as it would have in
+    a running show: the offline track is warm from the clip's first frame, and a tracker's first frames
+    from a cold start are a start-up transient, not the live path's steady error."""
     import tempfile
 
-    from facerig.capture.live import LiveOptions, LivePipeline
+    from facerig.capture.live import LivePipeline
     from facerig.capture.video import frames
     from facerig.control.calibration import load_calibration
     from facerig.head import load_head
@@ -150,16 +163,22 @@ def quality(head: Path, dataset: Path, clip: Path, start: int) -> dict[str, Any]
         cal_path.write_text(json.dumps(mapping_json["fit"]["calibration"]))
         cal = load_calibration(cal_path)  # the dataset performer's, stored with the mapping by facerig map
     regions = [k for k in rows[0] if k not in ("t", "tracked")]
-    images = list(frames(clip))[start:]
+    first = max(0, start - warmup)
+    images = list(frames(clip))[first:]
+    skip = start - first
     dims = {n: m.latent_dim for n, m in load_region_models(load_head(head), Registry()).items()}
     mapping = load_mapping(head / FILE_NAME, dims)
-    out: dict[str, Any] = {"head": str(head), "clip": str(clip), "frames": f"{start}..{start + len(images) - 1}"}
-    for mode in ("encoder", "landmarks"):
-        pipe = LivePipeline(head, LiveOptions(mode=mode))
+    out: dict[str, Any] = {"head": str(head), "clip": str(clip), "frames": f"{start}..{first + len(images) - 1}",
+                           "warmup_frames": skip}
+    for variant, options in quality_variants(head).items():
+        mode = options.mode
+        pipe = LivePipeline(head, options)
         live: dict[str, list[list[float]]] = {r: [] for r in regions}
         ok = []
         for i, rgb in enumerate(images):
-            res = pipe.process(rgb, start + i)
+            res = pipe.process(rgb, first + i)
+            if i < skip:
+                continue
             ok.append(res.face)
             if mode == "encoder":
                 z = res.latents if res.face else None
@@ -171,16 +190,33 @@ def quality(head: Path, dataset: Path, clip: Path, start: int) -> dict[str, Any]
         pipe.close()
         per_axis = {}
         for r in regions:
-            a = np.array([row[r] for row in rows[start:start + len(images)]], np.float64)
+            compared = rows[start:first + len(images)]
+            a = np.array([row[r] for row in compared], np.float64)
             b = np.array(live[r], np.float64)
-            keep = np.isfinite(b).all(1) & np.array([row.get("tracked", True) for row in rows[start:start + len(images)]])
+            keep = np.isfinite(b).all(1) & np.array([row.get("tracked", True) for row in compared])
             corr = []
             for k in range(a.shape[1]):
                 if a[keep, k].std() > 0.2:
                     corr.append((k, round(float(np.corrcoef(a[keep, k], b[keep, k])[0, 1]), 3),
                                  round(float(a[keep, k].std()), 2)))
             per_axis[r] = corr
-        out[mode] = {"faces": int(sum(ok)), "correlation": per_axis}
+        out[variant] = {"faces": int(sum(ok)), "correlation": per_axis, "encoders": pipe.encoders}
+    return out
+
+
+def quality_variants(head: Path) -> dict[str, Any]:
+    """The live paths the quality run compares: the lean tracker with the distilled encoders (where the
+    head has them) and with the full ones, the offline tracker's settings with the full encoders (what
+    the lean tracker alone costs), and the landmarks mode."""
+    from facerig.capture.live import LiveOptions
+    from facerig.capture.live_encoder import LIVE_DIR
+
+    out = {}
+    if (Path(head) / LIVE_DIR).is_dir():
+        out["encoder"] = LiveOptions(mode="encoder", encoder="auto")
+    out["encoder-full"] = LiveOptions(mode="encoder", encoder="full")
+    out["encoder-full-offline-tracker"] = LiveOptions(mode="encoder", encoder="full", intensity_every=1, iterations=10)
+    out["landmarks"] = LiveOptions(mode="landmarks")
     return out
 
 
@@ -195,10 +231,15 @@ def _markdown(report: dict[str, Any]) -> str:
                      f"{r['load_before'][0]} / {r['load_after'][0]} |")
     q = report.get("quality")
     if q:
-        lines += ["", f"quality: {q['head']} driven by {q['clip']} frames {q['frames']}", ""]
-        for mode in ("encoder", "landmarks"):
-            for region, axes in q[mode]["correlation"].items():
-                lines.append(f"- {mode} {region}: " + ", ".join(f"axis {k} r={c} (std {s})" for k, c, s in axes))
+        lines += ["", f"quality: {q['head']} driven by {q['clip']} frames {q['frames']} (the live tracker warmed "
+                      f"up on the {q.get('warmup_frames', 0)} frames before)", ""]
+        for variant, res in q.items():
+            if not isinstance(res, dict) or "correlation" not in res:
+                continue
+            for region, axes in res["correlation"].items():
+                enc = res.get("encoders", {}).get(region)
+                lines.append(f"- {variant} {region}{f' ({enc} encoder)' if enc else ''}: "
+                             + ", ".join(f"axis {k} r={c} (std {s})" for k, c, s in axes))
     return "\n".join(lines) + "\n"
 
 
@@ -208,11 +249,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=20.0, help="measured seconds per run (default 20)")
     parser.add_argument("--clip", type=Path, help="capture clip (default: the demo head rendered at 512x512)")
     parser.add_argument("--head", type=Path, help="head to serve (default the demo head)")
-    parser.add_argument("--modes", default="off,landmarks,encoder")
+    parser.add_argument("--modes", default="off,landmarks,encoder",
+                        help="runs, comma-separated: off, landmarks, encoder (distilled encoders where the head has "
+                             "them), encoder-full (the region models' own encoders)")
     parser.add_argument("--quality-head", type=Path)
     parser.add_argument("--quality-dataset", type=Path)
     parser.add_argument("--quality-clip", type=Path)
     parser.add_argument("--quality-from", type=int, default=0, help="first frame of the clip the head did not see")
+    parser.add_argument("--quality-warmup", type=int, default=20,
+                        help="frames before --quality-from the live tracker sees first, not compared (default 20)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="capture_campaign: %(message)s")
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -238,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
         report["speed"].append(r)
     if args.quality_head and args.quality_clip:
         log.info("quality: %s", args.quality_clip)
-        report["quality"] = quality(args.quality_head, args.quality_dataset, args.quality_clip, args.quality_from)
+        report["quality"] = quality(args.quality_head, args.quality_dataset, args.quality_clip, args.quality_from,
+                                    args.quality_warmup)
     (args.out / "capture_campaign.json").write_text(json.dumps(report, indent=1) + "\n")
     (args.out / "capture_campaign.md").write_text(_markdown(report))
     print(_markdown(report))
