@@ -90,7 +90,7 @@ class CaptureController(Controller):
         self.neutral.update({r: np.asarray(z, np.float64) for r, z in self.mapping.to_latents(np.zeros(arkit.COUNT)).items()
                              if r in dims})
         self.calibration = Calibration.default()
-        self._settings = {k: o[k] for k in ("intensity_every", "iterations", "samples", "fov_y_deg", "max_size", "torch_threads",
+        self._settings = {k: o[k] for k in ("intensity_every", "iterations", "samples", "intensity_size", "fov_y_deg", "max_size", "torch_threads",
                                             "zbuffer_size", "encoder", "nice") if k in o}
         self._settings["mode"] = self.mode
         self._loop_video = bool(o.get("loop", False))

@@ -31,13 +31,15 @@ from waiting import HANG_GUARD_S, wait_for
 
 pytestmark = pytest.mark.gl
 
-MAPPING = default_mapping({"eyes": 2, "mouth": 2})  # the demo head has no mapping file: the default applies
+# The bus is about the protocols, so it serves a copy of the demo head without its fitted mapping file
+# (python -m facerig.demo.mapping): the default mapping applies, whose inverse is exact for what it maps.
+MAPPING = default_mapping({"eyes": 2, "mouth": 2})
 
 
 class Bus:
     """The server's ports and a frame subscriber that reads the newest frame header."""
 
-    def __init__(self) -> None:
+    def __init__(self, head) -> None:
         self.vmc, self.livelink = free_port(), free_port()
         self.vmc_rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.vmc_rx.bind(("127.0.0.1", 0))
@@ -45,7 +47,7 @@ class Bus:
         self.ll_rx.bind(("127.0.0.1", 0))
         self.tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.proc, self.osc, self.pub = start_server(
-            demo_head_path(), "--vmc", f"127.0.0.1:{self.vmc}", "--livelink", f"127.0.0.1:{self.livelink}",
+            head, "--vmc", f"127.0.0.1:{self.vmc}", "--livelink", f"127.0.0.1:{self.livelink}",
             "--vmc-out", f"127.0.0.1:{self.vmc_rx.getsockname()[1]}",
             "--livelink-out", f"127.0.0.1:{self.ll_rx.getsockname()[1]}",
             "--midi", "none", "--show", "none", "--size", "128x128")
@@ -82,8 +84,14 @@ class Bus:
 
 
 @pytest.fixture(scope="module")
-def bus():
-    b = Bus()
+def bus(tmp_path_factory):
+    import shutil
+
+    from facerig.wire.arkit_map import FILE_NAME
+
+    head = tmp_path_factory.mktemp("head") / "demo"
+    shutil.copytree(demo_head_path(), head, ignore=shutil.ignore_patterns(FILE_NAME))
+    b = Bus(head)
     try:
         assert wait_for(lambda: b.newest() is not None), "no frame arrived"
         assert b.status()["arkit_mapping"] == "default"

@@ -5,19 +5,24 @@ run live beside the render loop:
 
 1. ``landmarks``: FaceMesh in tracking mode (:class:`facerig.capture.facemesh.FaceMeshVideo`);
 2. ``track``: the warm-started model-based tracker (:class:`facerig.capture.tracking.FaceTracker`) of the
-   head's neutral mesh and deformation basis, with its intensity term only every
-   ``intensity_every``-th frame (a landmark-only solve in between costs a few milliseconds instead of
-   tens) and fewer Gauss-Newton iterations; in ``landmarks`` mode the intensity term is never used,
-   since only the pose is needed there;
-3. ``patches`` (encoder mode): each region's ROI unwrapped through the tracked mesh, as ``prepare``;
-4. ``encode`` (encoder mode): ``model.encode(patch, vertices)`` per region.
+   head's neutral mesh and deformation basis, with its intensity term every ``intensity_every``-th frame
+   (default every frame: a landmark-only frame between two with it moves the eyes' patch enough to cost
+   the encoder's track its agreement with ``facerig encode``) on ``samples`` surface points (1000; the
+   offline tracker's 4000) and fewer Gauss-Newton iterations; in ``landmarks`` mode the intensity term is
+   never used, since only the pose is needed there;
+3. ``patches`` (encoder mode): each region's ROI unwrapped through the tracked mesh, as ``prepare``; only
+   every ``stride``-th texel where the region has a distilled live encoder
+   (:mod:`facerig.capture.live_encoder`, ``facerig distill``);
+4. ``encode`` (encoder mode): the distilled encoder, else ``model.encode(patch, vertices)``, per region.
 
 Beside them the expression features of the frame (:mod:`facerig.capture.expressions`; the ``landmarks``
 mode's input, and what a calibration records in either mode).  :class:`LivePipeline` is the per-frame
 object; :func:`run_worker` is the body of the capture process that ``facerig serve`` spawns (the
 controller ``capture`` in facerig_controllers): a reader thread keeps the newest frame of the source
-(:mod:`facerig.capture.sources`), the loop processes whichever frame is newest when it is free, and each
-result goes back through a bounded queue in which the newest wins.
+(:mod:`facerig.capture.sources`), a second thread runs FaceMesh on the newest frame (native code that
+leaves the GIL, so it overlaps the tracker where a core is free), the loop tracks and encodes whichever
+landmarked frame is newest when it is free, and each result goes back through a bounded queue in which
+the newest wins.
 """
 
 from __future__ import annotations
@@ -50,8 +55,9 @@ class LiveOptions:
 
     mode: str = "encoder"  # "encoder" (the region models' encoders) | "landmarks" (coefficients -> mapping)
     intensity_every: int = 1  # encoder mode: the tracker's intensity term every N-th frame (0: never)
-    iterations: int = 4  # Gauss-Newton iterations per frame (the offline tracker uses 10)
-    samples: int = 1000  # the intensity term's surface sample points (the offline tracker: 4000)
+    iterations: int = 3  # Gauss-Newton iterations per frame (the offline tracker uses 10)
+    samples: int = 600  # the intensity term's surface sample points (the offline tracker: 4000)
+    intensity_size: int = 128  # the intensity term's image: scaled so the face is at most this wide (0: full size)
     fov_y_deg: float = 30.0  # the camera's assumed vertical field of view (as prepare and encode assume)
     max_size: int = 640  # frames larger than this on their longer side are scaled down before anything else
     torch_threads: int = 1  # the encoders' torch threads (the render loop has the other core)
@@ -77,6 +83,8 @@ class LiveOptions:
             raise ValueError("iterations: must be between 1 and 50")
         if not 100 <= self.samples <= 20000:
             raise ValueError("samples: must be between 100 and 20000")
+        if self.intensity_size != 0 and not 32 <= self.intensity_size <= 8192:
+            raise ValueError("intensity_size: must be 0 (full size) or between 32 and 8192")
         if not 1.0 <= self.fov_y_deg <= 170.0:
             raise ValueError("fov_y_deg: must be between 1 and 170")
         if self.max_size < 64:
@@ -110,10 +118,12 @@ def head_ypr(rotation: np.ndarray) -> tuple[float, float, float]:
     return rotation_to_ypr(FRONTAL @ np.asarray(rotation, np.float64))
 
 
-def coarse_depth_buffer(vertices_cam: np.ndarray, triangles: np.ndarray, camera: Any, stride: int) -> np.ndarray:
-    """:func:`facerig.capture.texture.depth_buffer` rasterised ``stride`` times coarser, then repeated up to
-    the frame's size: the visibility test of a live frame at a fraction of the cost (the nearest surface
-    per block of stride x stride pixels; unwrap's depth tolerance grows with the stride)."""
+def coarse_depth_buffer(vertices_cam: np.ndarray, triangles: np.ndarray, camera: Any, stride: int,
+                        expand: bool = True) -> np.ndarray:
+    """:func:`facerig.capture.texture.depth_buffer` rasterised ``stride`` times coarser: the visibility test
+    of a live frame at a fraction of the cost (the nearest surface per block of stride x stride pixels;
+    unwrap's depth tolerance grows with the stride).  ``expand``: repeated up to the frame's size; else
+    the coarse buffer itself, which :meth:`RegionUnwrap.patch` reads with its ``zbuf_stride``."""
     from facerig.geom.raster import rasterize
 
     if stride <= 1:
@@ -125,6 +135,8 @@ def coarse_depth_buffer(vertices_cam: np.ndarray, triangles: np.ndarray, camera:
     w, h = -(-camera.width // stride), -(-camera.height // stride)
     tri, bary = rasterize(px[triangles], w, h, depth=-depth[triangles])
     zc = np.where(tri >= 0, np.einsum("hwk,hwk->hw", bary, depth[triangles[np.maximum(tri, 0)]]), np.inf)
+    if not expand:
+        return zc
     return np.repeat(np.repeat(zc, stride, 0), stride, 1)[: camera.height, : camera.width]
 
 
@@ -155,7 +167,7 @@ class RegionUnwrap:
         self.static = np.ascontiguousarray(static, np.float32)
 
     def patch(self, frame: np.ndarray, vertices_cam: np.ndarray, normals: np.ndarray, camera: Any,
-              zbuf: np.ndarray, tolerance: float) -> np.ndarray:
+              zbuf: np.ndarray, tolerance: float, zbuf_stride: int = 1) -> np.ndarray:
         """(h, w, 3) float32 patch in [0, 1], quantised to 8 bits like the training patches; texels that
         are hidden, grazing or off the mesh take the head's static texture (as prepare and encode)."""
         import cv2
@@ -175,6 +187,8 @@ class RegionUnwrap:
         col = np.clip(p[:, 0].astype(np.int64), 0, w_img - 1)
         row = np.clip(p[:, 1].astype(np.int64), 0, h_img - 1)
         inside = (p[:, 0] >= 0) & (p[:, 0] < w_img) & (p[:, 1] >= 0) & (p[:, 1] < h_img)
+        if zbuf_stride > 1:
+            row, col = row // zbuf_stride, col // zbuf_stride
         visible = inside & (cos > 0) & (z <= zbuf[row, col] + tolerance)
         n = self.shape[0] * self.shape[1]
         mx, my = np.full(n, -1.0, np.float32), np.full(n, -1.0, np.float32)
@@ -281,22 +295,31 @@ class LivePipeline:
             stddev = np.maximum(np.linalg.norm(head.basis.reshape(k, -1), axis=1), 1e-9) if k else np.ones(0)
             self.camera = PinholeCamera.from_fov(width, height, self.options.fov_y_deg)
             self._tracker = FaceTracker(head.vertices, head.basis, stddev, head.triangles, self.camera,
-                                        iterations=self.options.iterations, max_samples=self.options.samples)
+                                        iterations=self.options.iterations, max_samples=self.options.samples,
+                                        work_size=self.options.intensity_size or None)
             self._size = (width, height)
             self._tracked = 0
         return self._tracker
 
+    def landmarks(self, rgb: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """FaceMesh's landmarks of the next frame (tracking mode: frames in order) and the milliseconds."""
+        t0 = time.perf_counter()
+        lm = self.facemesh(rgb)
+        return lm, (time.perf_counter() - t0) * 1e3
+
     def process(self, rgb: np.ndarray, seq: int = 0, t: float | None = None,
-                stages: dict[str, float] | None = None) -> LiveResult:
-        """One (H, W, 3) uint8 RGB frame -> its result; stage times in milliseconds."""
+                stages: dict[str, float] | None = None, landmarks: Any = ...) -> LiveResult:
+        """One (H, W, 3) uint8 RGB frame -> its result; stage times in milliseconds.  ``landmarks``: the
+        frame's FaceMesh result when another thread found it already (with ``stages["landmarks"]``)."""
         from facerig.capture.expressions import landmark_features
 
         t = time.time() if t is None else t
         st = dict(stages or {})
-        t0 = time.perf_counter()
-        lm = self.facemesh(rgb)
+        if landmarks is ...:
+            lm, st["landmarks"] = self.landmarks(rgb)
+        else:
+            lm = landmarks
         t1 = time.perf_counter()
-        st["landmarks"] = (t1 - t0) * 1e3
         tracker = self._tracker_for(rgb.shape[1], rgb.shape[0])
         if lm is None:
             tracker.reset()
@@ -327,7 +350,7 @@ class LivePipeline:
         t0 = time.perf_counter()
         vc = np.asarray(res.vertices, np.float64)
         stride = max(1, round(max(self.camera.width, self.camera.height) / self.options.zbuffer_size))
-        zbuf = coarse_depth_buffer(vc, head.triangles, self.camera, stride)
+        zbuf = coarse_depth_buffer(vc, head.triangles, self.camera, stride, expand=False)
         tolerance = DEPTH_TOLERANCE_MM * stride
         k = len(self.basis)
         shape = self.neutral + np.tensordot(np.asarray(res.coeffs, np.float64), self.basis, axes=1) if k else self.neutral
@@ -337,7 +360,8 @@ class LivePipeline:
         frame = np.ascontiguousarray(rgb)
         inputs = {}
         for spec in head.regions:
-            patch = self.unwrappers[spec.name].patch(frame, vc, normals, self.camera, zbuf, tolerance)
+            patch = self.unwrappers[spec.name].patch(frame, vc, normals, self.camera, zbuf, tolerance,
+                                                     zbuf_stride=stride if stride > 1 else 1)
             inputs[spec.name] = (patch.astype(np.float32), shape[head.region_vertices[spec.name]].astype(np.float32))
         t1 = time.perf_counter()
         latents = {}
@@ -369,6 +393,88 @@ def _put_newest(q: Any, item: Any) -> bool:
     return False
 
 
+class _Newest:
+    """The one-slot hand-off between the capture process's two stages: the newest item wins (a replaced
+    one is counted by the caller), and the first stage can ask when to start its next frame so that it
+    is ready just as the second stage is free (:meth:`wait_for_slot`): a frame landmarked earlier would
+    only wait, growing older, and FaceMesh on frames that are then replaced costs the render loop CPU."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._item: Any = None
+        self._busy_since: float | None = None  # when the second stage took its current item
+        self._busy_s: float | None = None  # its recent time per item (an exponential average)
+
+    def put(self, item: Any) -> bool:
+        """False when an item nobody took was replaced."""
+        with self._cond:
+            replaced = self._item is not None
+            self._item = item
+            self._cond.notify_all()
+        return not replaced
+
+    def take(self, timeout: float) -> Any:
+        with self._cond:
+            if self._item is None:
+                self._cond.wait(timeout)
+            item, self._item = self._item, None
+            if item is not None:
+                self._busy_since = time.monotonic()
+                self._cond.notify_all()
+            return item
+
+    def done(self) -> None:
+        """The second stage finished the item it took last."""
+        with self._cond:
+            if self._busy_since is not None:
+                took = time.monotonic() - self._busy_since
+                self._busy_s = took if self._busy_s is None else 0.8 * self._busy_s + 0.2 * took
+            self._busy_since = None
+            self._cond.notify_all()
+
+    def wait_for_slot(self, lead_s: float, timeout: float) -> bool:
+        """Wait until an item started now would be ready about when the second stage is free (``lead_s``:
+        how long the first stage takes); False after ``timeout`` without that."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                now = time.monotonic()
+                wait = deadline - now
+                if self._item is None:
+                    if self._busy_since is None:
+                        return True
+                    start_at = self._busy_since + (self._busy_s or 0.0) - lead_s
+                    if now >= start_at:
+                        return True
+                    wait = min(wait, start_at - now)
+                if now >= deadline:
+                    return False
+                self._cond.wait(max(wait, 0.001))
+
+
+def _landmark_stage(reader: Any, pipeline: LivePipeline, handoff: _Newest, stop: Any, counters: dict[str, int]) -> None:
+    """The capture process's first stage: FaceMesh on the newest frame, timed to be ready as the second
+    stage is free, and handed to it."""
+    last = -1
+    cost_s = 0.0
+    while not stop.is_set():
+        if not handoff.wait_for_slot(cost_s + 0.003, timeout=0.1):
+            continue
+        item = reader.newest(after=last, timeout=0.1)
+        if item is None:
+            continue
+        last = item.seq
+        try:
+            lm, ms = pipeline.landmarks(item.rgb)
+        except Exception as exc:  # noqa: BLE001 - counted; the frame goes on as one without a face
+            counters["errors"] = counters.get("errors", 0) + 1
+            log.debug("capture: FaceMesh failed: %s", exc)
+            lm, ms = None, 0.0
+        cost_s = ms / 1e3 if cost_s == 0.0 else 0.8 * cost_s + 0.2 * ms / 1e3
+        if not handoff.put((item, lm, ms)):
+            counters["landmarked_dropped"] = counters.get("landmarked_dropped", 0) + 1
+
+
 def run_worker(source: str, head_dir: str, settings: dict[str, Any], loop: bool, results: Any, stop: Any,
                stats_every_s: float = 0.5) -> None:
     """The capture process: read ``source``'s newest frames and process them until ``stop`` is set.
@@ -394,14 +500,19 @@ def run_worker(source: str, head_dir: str, settings: dict[str, Any], loop: bool,
     reader = open_source(source, loop=loop, max_size=options.max_size)
     thread = threading.Thread(target=reader.run, args=(stop,), name="facerig-capture-reader", daemon=True)
     thread.start()
+    # Two stages, each on the newest input it can get: FaceMesh (native code, without the GIL) on its own
+    # thread, the tracker, patches and encoders here, so the two overlap where a core is free.
+    handoff = _Newest()
+    marker = threading.Thread(target=_landmark_stage, args=(reader, pipeline, handoff, stop, counters),
+                              name="facerig-capture-landmarks", daemon=True)
+    marker.start()
     _put_newest(results, ("hello", {"mode": options.mode, "source": source, "regions": sorted(pipeline.models),
                                     "encoders": pipeline.encoders}))
     rates: list[float] = []
     next_stats = time.monotonic()
-    last_seq = -1
     try:
         while not stop.is_set():
-            item = reader.newest(after=last_seq, timeout=0.1)
+            got = handoff.take(timeout=0.1)
             now = time.monotonic()
             if now >= next_stats:
                 next_stats = now + stats_every_s
@@ -409,16 +520,18 @@ def run_worker(source: str, head_dir: str, settings: dict[str, Any], loop: bool,
                 rates[:] = recent
                 rate = (len(recent) - 1) / max(recent[-1] - recent[0], 1e-9) if len(recent) > 1 else 0.0
                 _put_newest(results, ("stats", {**counters, **reader.stats(), "rate_hz": round(rate, 2)}))
-            if item is None:
+            if got is None:
                 continue
-            last_seq = item.seq
+            item, lm, lm_ms = got
             try:
-                res = pipeline.process(item.rgb, item.seq, item.t, {"decode": item.decode_ms})
+                res = pipeline.process(item.rgb, item.seq, item.t, {"decode": item.decode_ms, "landmarks": lm_ms},
+                                       landmarks=lm)
             except Exception as exc:  # noqa: BLE001 - one bad frame is counted, the next one is tried
                 counters["errors"] = counters.get("errors", 0) + 1
                 if counters["errors"] == 1:
                     log.exception("capture: processing a frame failed")
                 res = LiveResult(item.seq, item.t, False, reason=f"error: {exc}")
+            handoff.done()
             counters["processed"] += 1
             rates.append(time.monotonic())
             if not res.face:
@@ -428,5 +541,6 @@ def run_worker(source: str, head_dir: str, settings: dict[str, Any], loop: bool,
     finally:
         stop.set()
         thread.join(timeout=2.0)
+        marker.join(timeout=2.0)
         pipeline.close()
 

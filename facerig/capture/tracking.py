@@ -296,15 +296,27 @@ def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     return out.reshape(img.shape)
 
 
+def _downscale(img: np.ndarray, scale: float) -> tuple[np.ndarray, float, float]:
+    """Area-average ``img`` by about ``scale``; returns it and the exact x and y factors (1, 1 without OpenCV)."""
+    try:
+        import cv2
+    except ImportError:
+        return img, 1.0, 1.0
+    h, w = img.shape[:2]
+    nw, nh = max(2, int(round(w * scale))), max(2, int(round(h * scale)))
+    out = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA).reshape(nh, nw, -1)
+    return out, nw / w, nh / h
+
+
 class _Frame:
     """A preprocessed frame: blurred RGB and its gradients, sampled together bilinearly."""
 
-    def __init__(self, rgb: np.ndarray, sigma: float, box: tuple[int, int, int, int] | None = None):
+    def __init__(self, rgb: np.ndarray, sigma: float, box: tuple[int, int, int, int] | None = None,
+                 scale: float = 1.0):
         # ``box`` (x0, y0, x1, y1): only that part of the frame is prepared (the face's, from the previous
         # frame); a point outside it counts as outside the image.  float32 (samples are blended in float64): the blur and gradients of a 512 x 512 frame took
         # ~65 ms in float64 with scipy, ~15 ms so, and differ by < 3e-7.
         img = np.asarray(rgb)
-        img = img.astype(np.float32) * np.float32(1 / 255) if img.dtype == np.uint8 else img.astype(np.float32)
         if img.ndim == 2:
             img = img[..., None]
         self.ox = self.oy = 0
@@ -312,18 +324,28 @@ class _Frame:
             x0, y0, x1, y1 = box
             img = img[y0:y1, x0:x1]
             self.ox, self.oy = x0, y0
-        img = np.ascontiguousarray(img[..., :3])
+        img = img[..., :3]
+        img = img.astype(np.float32) * np.float32(1 / 255) if img.dtype == np.uint8 else img.astype(np.float32)
+        img = np.ascontiguousarray(img)
+        # ``scale`` < 1: the image area-averaged to that size (positions in, and gradients out, stay in
+        # the frame's pixels).
+        self.sx = self.sy = 1.0
+        if scale < 1.0:
+            img, self.sx, self.sy = _downscale(img, scale)
         if sigma > 0:
             img = _blur(img, sigma)
         h, w, c = img.shape
         self.channels = c
         self.height, self.width = h, w
         gy, gx = np.gradient(img, axis=(0, 1))
+        if self.sx != 1.0:
+            gx *= np.float32(self.sx)
+            gy *= np.float32(self.sy)
         self.stack = np.concatenate([img, gx, gy], axis=2).reshape(-1, 3 * c)
 
     def sample(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 2) pixel positions -> ((N, 3C) colour, d/dx, d/dy; (N,) inside the image)."""
-        fx, fy = xy[:, 0] - (0.5 + self.ox), xy[:, 1] - (0.5 + self.oy)
+        fx, fy = (xy[:, 0] - self.ox) * self.sx - 0.5, (xy[:, 1] - self.oy) * self.sy - 0.5
         inside = (fx >= 0) & (fy >= 0) & (fx <= self.width - 1) & (fy <= self.height - 1)
         fx = np.clip(fx, 0, self.width - 1.000001)
         fy = np.clip(fy, 0, self.height - 1.000001)
@@ -360,6 +382,7 @@ class FaceTracker:
         blur_sigma: float = 1.0,
         min_facing: float = 0.2,
         min_visible_fraction: float = 0.2,
+        work_size: float | None = None,
     ):
         self.model = DeformableModel.create(mean, basis, stddev)
         self.triangles = np.asarray(triangles, dtype=np.int64)
@@ -380,6 +403,11 @@ class FaceTracker:
         self._previous: TrackResult | None = None
         self._samples = None  # (tri (S,), bary (S, 3), appearance (S, C), mean (S, 3), basis (S, 3, K))
         self._stride = 1.0
+        # The intensity term's image: the frame scaled so that the face is at most ``work_size`` pixels
+        # across (None: the frame's own resolution, as prepare and encode track).  Chosen with the
+        # appearance on the first frame and kept with it, so appearance and frames are sampled alike.
+        self.work_size = None if work_size is None else float(work_size)
+        self._scale = 1.0
 
     # --------------------------------------------------------------------------------------------------
     @property
@@ -411,9 +439,8 @@ class FaceTracker:
         # The blurred frame and its gradients serve the intensity term and the first frame's appearance
         # only; a landmark-only solve (intensity weight 0, the live path's lean frames) skips them.
         frame = None
-        if self.weights.intensity > 0 or self._samples is None:
-            box = self._face_box(prev, shape) if self._samples is not None else None
-            frame = _Frame(frame_rgb, self.blur_sigma, box)
+        if self.weights.intensity > 0 and self._samples is not None:
+            frame = _Frame(frame_rgb, self.blur_sigma, self._face_box(prev, shape), self._scale)
         if prev is None:
             try:
                 pose = initial_pose(self.model.mean, lm, self.camera, ids)
@@ -423,6 +450,8 @@ class FaceTracker:
             if self._samples is None:  # the first frame: assumed neutral, it becomes the appearance
                 result = self._evaluate(pose, coeffs, ids, lm, 0, float("nan"))
                 if result.ok:
+                    self._scale = self._work_scale(result)
+                    frame = _Frame(frame_rgb, self.blur_sigma, None, self._scale)
                     self._capture_appearance(frame, pose)
                     result = TrackResult(result.pose, result.coeffs, result.vertices, result.landmark_rmse_px,
                                          0.0, True, None, 0)
@@ -446,6 +475,13 @@ class FaceTracker:
         return result
 
     # --------------------------------------------------------------------------------------------------
+    def _work_scale(self, result: TrackResult) -> float:
+        if self.work_size is None:
+            return 1.0
+        px = self.camera.project_camera(np.asarray(result.vertices, np.float64))
+        size = float((px.max(0) - px.min(0)).max()) if np.isfinite(px).all() else 0.0
+        return min(1.0, self.work_size / size) if size > 0 else 1.0
+
     def _face_box(self, prev: TrackResult | None, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
         """The part of the frame the intensity term can reach: the previous frame's projected mesh with a
         margin for the motion since and the blur (None: the whole frame)."""

@@ -19,13 +19,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset folder of the head's performer")
     p.add_argument("--head", required=True, type=Path, help="head folder with trained region models")
     p.add_argument("--ridge", type=positive_float, default=1e-3, help="ridge penalty (default 0.001)")
+    p.add_argument("--frames", choices=("all", "train"), default="all",
+                   help="fit on all tracked frames (default) or the train split only (to measure on the val frames)")
     return p
 
 
 def run(args: argparse.Namespace, registry=None) -> int:
     from facerig.models.arkit_fit import fit_head_mapping
 
-    mapping = fit_head_mapping(args.dataset, args.head, registry=registry, ridge=args.ridge)
+    mapping = fit_head_mapping(args.dataset, args.head, registry=registry, ridge=args.ridge, frames=args.frames)
     for region, rep in mapping.fit.get("regions", {}).items():
         r2 = rep.get("to_latents_r2", [])
         print(f"{region}: coefficients -> latents R^2 {', '.join(f'{v:.2f}' for v in r2[:6])}"

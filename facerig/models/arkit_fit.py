@@ -77,12 +77,14 @@ def dataset_samples(dataset: str | Path, head_dir: str | Path, registry: Any = N
 
 
 def fit_head_mapping(dataset: str | Path, head_dir: str | Path, registry: Any = None, ridge: float = 1e-3,
-                     write: bool = True) -> Any:
-    """Fit ``head_dir``'s ARKit mapping on ``dataset`` (module docstring) and write it into the head folder."""
+                     write: bool = True, frames: str = "all") -> Any:
+    """Fit ``head_dir``'s ARKit mapping on ``dataset`` (module docstring) and write it into the head folder.
+    ``frames``: "all" tracked frames (the most data: a head's mapping for the show), or "train" only (so
+    that the validation frames can measure it: the capture campaign's quality run)."""
     from facerig.control.calibration import SUPPORTED
     from facerig.wire.arkit_map import FILE_NAME, ArkitMapping, fit_mapping, save_mapping
 
-    s = dataset_samples(dataset, head_dir, registry)
+    s = dataset_samples(dataset, head_dir, registry, frames=frames)
     cal = s["calibration"]
     coefficients = np.array([cal.coefficients(f) for f in s["features"]])
     inputs = {r: list(SUPPORTED) for r in s["latents"]}
@@ -90,7 +92,7 @@ def fit_head_mapping(dataset: str | Path, head_dir: str | Path, registry: Any = 
         fitted = fit_mapping(coefficients, s["latents"], ridge=ridge, inputs=inputs)
     except ValueError as exc:
         raise FacerigError(f"{dataset}: the mapping cannot be fitted ({exc})") from None
-    fit = {**fitted.fit, "dataset": str(dataset), "calibration": cal.to_json(),
+    fit = {**fitted.fit, "dataset": str(dataset), "frames": frames, "calibration": cal.to_json(),
            "inputs": "landmark-estimated ARKit coefficients (facerig.control.calibration.SUPPORTED)"}
     mapping = ArkitMapping(fitted.regions, source=str(Path(head_dir) / FILE_NAME), fit=fit)
     if write:

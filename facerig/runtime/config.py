@@ -170,8 +170,9 @@ class CaptureOptions:
     hold_s: float = 0.5  # no face: the last values hold this long ...
     ease_s: float = 1.0  # ... then ease to the head's neutral over this long
     intensity_every: int = 1  # encoder mode: the tracker's intensity term every N-th frame (0: never)
-    iterations: int = 4  # tracker Gauss-Newton iterations per frame
-    samples: int = 1000  # the tracker's intensity term: surface sample points (the offline tracker: 4000)
+    iterations: int = 3  # tracker Gauss-Newton iterations per frame
+    samples: int = 600  # the tracker's intensity term: surface sample points (the offline tracker: 4000)
+    intensity_size: int = 128  # the intensity term's image: scaled so the face is at most this wide (0: full)
     fov_y_deg: float = 30.0  # the camera's assumed vertical field of view
     max_size: int = 640  # frames are scaled down to at most this on their longer side
     torch_threads: int = 1  # the capture process's torch threads
@@ -198,6 +199,8 @@ class CaptureOptions:
             raise ValueError("iterations: must be between 1 and 50")
         if not 100 <= self.samples <= 20000:
             raise ValueError("samples: must be between 100 and 20000")
+        if self.intensity_size != 0 and not 32 <= self.intensity_size <= 8192:
+            raise ValueError("intensity_size: must be 0 (full size) or between 32 and 8192")
         if not 1.0 <= self.fov_y_deg <= 170.0:
             raise ValueError("fov_y_deg: must be between 1 and 170")
         if self.max_size < 64:

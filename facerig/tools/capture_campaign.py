@@ -21,8 +21,9 @@ process (the same :class:`facerig.capture.live.LivePipeline` the capture process
 order, so every frame is processed; the tracker warmed up on the ``--quality-warmup`` frames before, as
 in a running show) and compared per latent axis with ``facerig encode``'s offline track
 of the same frames (Pearson correlation, on the axes whose offline track moves: standard deviation above
-0.2).  Landmarks mode uses the head's ``arkit_mapping.json`` (``facerig map``) and the calibration stored
-with it (the dataset performer's own).
+0.2).  Landmarks mode uses an ARKit mapping fitted like ``facerig map --frames train`` (on the dataset's
+train split only, so that the measured frames are new to it as well; the head's own
+``arkit_mapping.json`` is not read) and the calibration of the dataset's performer on those frames.
 
 Writes DIR/capture_campaign.json and DIR/capture_campaign.md.
 """
@@ -150,24 +151,28 @@ def quality(head: Path, dataset: Path, clip: Path, start: int, warmup: int = 20)
     from facerig.capture.video import frames
     from facerig.control.calibration import load_calibration
     from facerig.head import load_head
+    from facerig.models.arkit_fit import fit_head_mapping
     from facerig.models.encode import encode_video
     from facerig.registry import Registry, load_region_models
-    from facerig.wire.arkit_map import FILE_NAME, load_mapping
 
     with tempfile.TemporaryDirectory() as tmp:
         off_path = Path(tmp) / "offline.jsonl"
         encode_video(head, clip, off_path)
         rows = [json.loads(line) for line in off_path.read_text().splitlines()]
-        mapping_json = json.loads((head / FILE_NAME).read_text())
+        # The mapping of the landmarks mode fitted on the dataset's train split only (facerig map --frames
+        # train), in memory: the head's own arkit_mapping.json may have seen the frames measured here.
+        fitted = fit_head_mapping(dataset, head, write=False, frames="train")
         cal_path = Path(tmp) / "cal.json"
-        cal_path.write_text(json.dumps(mapping_json["fit"]["calibration"]))
-        cal = load_calibration(cal_path)  # the dataset performer's, stored with the mapping by facerig map
+        cal_path.write_text(json.dumps(fitted.fit["calibration"]))
+        cal = load_calibration(cal_path)  # the dataset performer's, from its train frames
     regions = [k for k in rows[0] if k not in ("t", "tracked")]
     first = max(0, start - warmup)
     images = list(frames(clip))[first:]
     skip = start - first
     dims = {n: m.latent_dim for n, m in load_region_models(load_head(head), Registry()).items()}
-    mapping = load_mapping(head / FILE_NAME, dims)
+    mapping = fitted
+    if set(mapping.regions) - set(dims):
+        raise RuntimeError(f"{head}: the fitted mapping names regions the head does not have")
     out: dict[str, Any] = {"head": str(head), "clip": str(clip), "frames": f"{start}..{first + len(images) - 1}",
                            "warmup_frames": skip}
     for variant, options in quality_variants(head).items():
@@ -215,7 +220,8 @@ def quality_variants(head: Path) -> dict[str, Any]:
     if (Path(head) / LIVE_DIR).is_dir():
         out["encoder"] = LiveOptions(mode="encoder", encoder="auto")
     out["encoder-full"] = LiveOptions(mode="encoder", encoder="full")
-    out["encoder-full-offline-tracker"] = LiveOptions(mode="encoder", encoder="full", intensity_every=1, iterations=10)
+    out["encoder-full-offline-tracker"] = LiveOptions(mode="encoder", encoder="full", intensity_every=1, iterations=10,
+                                                      samples=4000, intensity_size=0)
     out["landmarks"] = LiveOptions(mode="landmarks")
     return out
 

@@ -1,9 +1,9 @@
 """``python -m facerig.tools.capture_figure``: performers' frames beside the head they drive live (issue 12).
 
     python -m facerig.tools.capture_figure --out FIG.png [--head HEAD] [--mode landmarks|encoder]
-        --clip CLIP [--frames 40,80,120] [--clip OTHER --frames 30,60,90] [--source pixels|landmarks]
+        --clip CLIP [--frames 40,80,120] [--source pixels|landmarks] [--clip OTHER --frames 30,60,90 ...]
 
-One row per ``--clip`` (each ``--frames`` list belongs to the ``--clip`` before it): for each chosen frame,
+One row per ``--clip`` (each ``--frames`` and ``--source`` belongs to the ``--clip`` before it): for each chosen frame,
 the performer (the frame's pixels, or with ``--source landmarks`` only its FaceMesh landmarks drawn on
 black: what the landmarks mode sees, and no crop of a person's video) beside the head rendered with the
 latents and head pose the live path gave that frame.  Every clip runs through the same
@@ -26,6 +26,18 @@ from typing import Any
 import numpy as np
 
 CAPTION = 22
+
+
+class _PerClip(argparse.Action):
+    """``--frames`` / ``--source``: stored for the ``--clip`` given last before it."""
+
+    def __call__(self, parser, namespace, values, option_string=None):  # type: ignore[override]
+        clips = getattr(namespace, "clip", None) or []
+        if not clips:
+            parser.error(f"{option_string} belongs to a --clip before it")
+        table = dict(getattr(namespace, self.dest, None) or {})
+        table[len(clips) - 1] = values
+        setattr(namespace, self.dest, table)
 
 
 def drive(head_dir: Path, clip: Path, frames: list[int], mode: str, calibrate_s: float) -> list[dict[str, Any]]:
@@ -167,26 +179,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--head", type=Path, help="head folder (default the built-in demo head)")
     p.add_argument("--mode", choices=("landmarks", "encoder"), default="landmarks")
     p.add_argument("--clip", type=Path, action="append", required=True, help="a performer's clip (one row each)")
-    p.add_argument("--frames", action="append", help="comma-separated frame numbers of the --clip before it")
-    p.add_argument("--source", choices=("pixels", "landmarks"), default="pixels",
-                   help="show the performer as the frame's pixels or only its landmarks (default pixels)")
+    p.add_argument("--frames", action=_PerClip, help="comma-separated frame numbers of the --clip before it")
+    p.add_argument("--source", choices=("pixels", "landmarks"), action=_PerClip,
+                   help="the --clip before it shown as the frame's pixels or only its landmarks (default pixels)")
     p.add_argument("--calibrate-s", type=float, default=2.0, help="each clip's calibration window (default 2 s)")
     p.add_argument("--size", type=int, default=256, help="panel size in pixels (default 256)")
     args = p.parse_args(argv)
-    frames = args.frames or []
-    if len(frames) > len(args.clip):
-        p.error("each --frames belongs to a --clip before it")
-    frames += ["30,60,90"] * (len(args.clip) - len(frames))
+    frames = [(args.frames or {}).get(k, "30,60,90") for k in range(len(args.clip))]
+    sources = [(args.source or {}).get(k, "pixels") for k in range(len(args.clip))]
     head = args.head or demo_head_path()
     rows = []
     try:
-        for clip, fr in zip(args.clip, frames, strict=True):
+        for clip, fr, source in zip(args.clip, frames, sources, strict=True):
             chosen = [int(x) for x in fr.split(",") if x.strip()]
             entries = drive(head, clip, chosen, args.mode, args.calibrate_s)
             heads = render_row(head, entries, args.size)
-            sources = [source_panel(e, landmark_drawing(e["rgb"], args.size) if args.source == "landmarks" else None,
-                                    args.size, args.source) for e in entries]
-            rows.append((clip.stem, entries, sources, heads))
+            panels = [source_panel(e, landmark_drawing(e["rgb"], args.size) if source == "landmarks" else None,
+                                   args.size, source) for e in entries]
+            rows.append((clip.stem, entries, panels, heads))
     except (FacerigError, ValueError) as exc:
         print(f"capture_figure: {exc}", file=sys.stderr)
         return 1
