@@ -318,6 +318,13 @@ class OSCController(Controller):
         self.max_connections = int(opts.get("max_connections", 16))
         self.max_packet = int(opts.get("max_packet", wire.MAX_PACKET))
         self.rcvbuf = int(opts.get("rcvbuf", 4 << 20))
+        # Upper bounds: each raises what one sender can make facerig hold (SPEC §4 leaves them open).
+        if not 16 <= self.max_packet <= 16 << 20:
+            raise ValueError(f"max_packet: {self.max_packet} bytes; must be 16 to {16 << 20} (16 MiB)")
+        if not 0 <= self.max_connections <= 1024:
+            raise ValueError(f"max_connections: {self.max_connections}; must be 0 to 1024")
+        if not 4096 <= self.rcvbuf <= 256 << 20:
+            raise ValueError(f"rcvbuf: {self.rcvbuf} bytes; must be 4096 to {256 << 20} (256 MiB)")
         self.router = OSCRouter(lambda: self.context.target.region_dims, self.context.status)
         self._udp: socket.socket | None = None
         self._tcp: socket.socket | None = None

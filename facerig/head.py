@@ -144,16 +144,42 @@ def vertices_in_roi(uvs: np.ndarray, roi: tuple[int, int, int, int], width: int,
     return np.flatnonzero(inside).astype(np.int64)
 
 
+MAX_TEXTURE_SIDE = 16384  # a texture or plate larger than this on a side is refused before it is decoded
+
+
+def inside(root: Path, rel: str, where: str) -> Path:
+    """``root / rel`` for a path a head (or model) folder names: relative, without ``..``, and still inside
+    ``root`` once symlinks are resolved; else a ConfigError naming ``where``.  A head folder is data a
+    user may have downloaded: it must not make facerig read files elsewhere."""
+    from pathlib import PurePath
+
+    pure = PurePath(rel)
+    drive = len(rel) > 1 and rel[1] == ":"  # C:... names another drive on Windows
+    if not rel or pure.is_absolute() or rel.startswith(("/", "\\")) or drive or ".." in pure.parts:
+        raise ConfigError(f"{where}: {rel!r} must be a path inside the folder (relative, no '..')")
+    path = root / pure
+    try:
+        real, base = path.resolve(), root.resolve()
+    except (OSError, RuntimeError) as exc:
+        raise ConfigError(f"{where}: {rel!r} cannot be resolved ({exc})") from None
+    if real != base and base not in real.parents:
+        raise ConfigError(f"{where}: {rel!r} leads outside the folder (a symlink to {real})")
+    return path
+
+
 def _read_png(path: Path, where: str) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(path) as im:
+            w, h = im.size
+            if max(w, h) > MAX_TEXTURE_SIDE:
+                raise ConfigError(f"{where}: {path} claims {w}x{h} pixels; at most {MAX_TEXTURE_SIDE} a side")
             return np.asarray(im.convert("RGB"), dtype=np.uint8).copy()
     except FileNotFoundError:
         raise ConfigError(f"{where}: file {path} does not exist") from None
-    except (UnidentifiedImageError, OSError) as exc:
-        raise ConfigError(f"{where}: {path} is not a readable image ({exc})") from None
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError, ValueError) as exc:
+        raise ConfigError(f"{where}: {path} is not a readable image ({type(exc).__name__}: {exc})") from None
 
 
 def _read_mesh(path: Path, where: str) -> dict[str, np.ndarray]:
@@ -176,14 +202,14 @@ def load_head(root: str | Path) -> Head:
     spec = from_table(HeadSpec, read_toml(toml_path), str(toml_path))
     src = str(toml_path)
 
-    texture = _read_png(root / spec.texture.file, f"{src}: texture.file")
+    texture = _read_png(inside(root, spec.texture.file, f"{src}: texture.file"), f"{src}: texture.file")
     if texture.shape[:2] != (spec.texture.height, spec.texture.width):
         raise ConfigError(
             f"{src}: texture: {spec.texture.file} is {texture.shape[1]}x{texture.shape[0]}, "
             f"head.toml says {spec.texture.width}x{spec.texture.height}"
         )
 
-    mesh_path = root / spec.mesh.file
+    mesh_path = inside(root, spec.mesh.file, f"{src}: mesh.file")
     arrays = _read_mesh(mesh_path, f"{src}: mesh.file")
     mwhere = f"{mesh_path}"
     for key in ("vertices", "triangles", "uvs"):
@@ -221,11 +247,11 @@ def load_head(root: str | Path) -> Head:
         idx = vertices_in_roi(uvs, region.roi, spec.texture.width, spec.texture.height)
         if len(idx) == 0:
             raise ConfigError(f"{src}: {key}.roi: no mesh vertex has its UV inside region {region.name!r}")
-        if not (root / region.path).is_dir():
+        if not inside(root, region.path, f"{src}: {key}.path").is_dir():
             raise ConfigError(f"{src}: {key}.path: model folder {root / region.path} does not exist")
         region_vertices[region.name] = idx
 
-    if spec.plate and not (root / spec.plate).is_file():
+    if spec.plate and not inside(root, spec.plate, f"{src}: plate").is_file():
         raise ConfigError(f"{src}: plate: file {root / spec.plate} does not exist")
 
     for arr in (texture, vertices, triangles, uvs, basis):

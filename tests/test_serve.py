@@ -168,6 +168,14 @@ def test_sigterm_during_a_grid_build_cancels_it_and_exits_cleanly(tmp_path):
     assert not list(cache.glob("grids/*.safetensors"))  # nothing half-built was cached
 
 
+def bad_option_config(tmp_path):
+    """A serve config whose extra controller has an option that does not convert (issue 15)."""
+    path = tmp_path / "bad_option.toml"
+    path.write_text('[decode]\ncache = "none"\n\n'  # no grid build to cancel (its own log line)
+                    '[[controllers]]\nplugin = "osc"\nendpoint = "127.0.0.1:0"\noptions = { max_packet = "big" }\n')
+    return path
+
+
 def test_bad_flags_are_one_line_errors(tmp_path):
     env = dict(os.environ)
     for args, needle in [
@@ -177,6 +185,9 @@ def test_bad_flags_are_one_line_errors(tmp_path):
         (["serve", "--head", str(tmp_path)], "head.toml: no such file"),
         (["serve", "--frames", "-1"], "positive integer"),
         (["serve", "--config", str(tmp_path / "nope.toml")], "nope.toml: no such file"),
+        (["serve", "--config", str(bad_option_config(tmp_path)), "--osc", "none", "--zmq-out", "none", "--zmq-in",
+          "none", "--zmq-pull", "none", "--web", "none", "--vmc", "none", "--midi", "none", "--show", "none",
+          "--frames", "1"], "[[controllers]] entry 1 (osc on 127.0.0.1:0): bad option"),
         (["send", "eyes", "1"], "/"),
         (["tap", "tcp://127.0.0.1:1", "--frames", "1", "--timeout", "0.3"], "no frame from"),
     ]:

@@ -84,9 +84,11 @@ class Manifest:
         path = Path(root) / MANIFEST
         try:
             data = json.loads(path.read_text())
+            if not isinstance(data, dict):
+                raise FacerigError(f"{path}: corrupt manifest (a JSON {type(data).__name__}, not an object)")
             if data.get("version") != FORMAT_VERSION:
                 raise FacerigError(f"{path}: dataset format {data.get('version')} is not {FORMAT_VERSION}")
-            return cls(
+            manifest = cls(
                 texture_size=int(data["texture_size"]),
                 regions=[RegionEntry(**r) for r in data["regions"]],
                 clips=[ClipEntry(**c) for c in data["clips"]],
@@ -95,14 +97,26 @@ class Manifest:
             )
         except FileNotFoundError:
             raise FacerigError(f"{path}: not a facerig dataset (no manifest); run facerig prepare") from None
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
             raise FacerigError(f"{path}: corrupt manifest ({exc!r})") from None
+        except IsADirectoryError:
+            raise FacerigError(f"{path}: a folder, not a manifest") from None
+        for name in [c.name for c in manifest.clips] + [r.name for r in manifest.regions]:
+            if not _safe_name(name):
+                raise FacerigError(f"{path}: clip or region name {name!r} is not a plain file name")
+        return manifest
 
     def region(self, name: str) -> RegionEntry:
         for r in self.regions:
             if r.name == name:
                 return r
         raise FacerigError(f"dataset has no region {name!r} (it has {', '.join(r.name for r in self.regions)})")
+
+
+def _safe_name(name: Any) -> bool:
+    """A clip or region name becomes a file or folder name in the dataset: no separators, no ``..``."""
+    return (isinstance(name, str) and 0 < len(name) <= 255 and name not in (".", "..")
+            and not any(c in name for c in "/\\\0"))
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -145,6 +159,9 @@ def load_region_frames(root: Path, region: str, split: str | None = None) -> dic
         if not path.exists():
             continue
         arrays = load_arrays(path)
+        missing = [k for k in ("patches", "vertices", "frame") if k not in arrays]
+        if missing:
+            raise FacerigError(f"{path}: missing tensor {', '.join(repr(k) for k in missing)} (not a facerig dataset file)")
         keep = np.array([split is None or splits.get((clip.name, int(i))) == split for i in arrays["frame"]], bool)
         patches.append(arrays["patches"][keep])
         verts.append(arrays["vertices"][keep])

@@ -49,8 +49,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.head is not None and not (args.head / "head.toml").is_file():
         raise FacerigError(f"--head {args.head}: no head.toml there")
-    if args.grid_cells < 2:
-        raise FacerigError("--grid-cells: need at least 2")
+    if not 2 <= args.grid_cells <= 129:
+        raise FacerigError("--grid-cells: need 2 to 129")
+    if args.json is not None:
+        from facerig.cli.argtypes import check_writable
+
+        check_writable(args.json, "--json")  # before the run, not after it
     logging.getLogger("facerig.runtime.server").setLevel(logging.WARNING)  # no per-second status lines here
     logging.getLogger("facerig_controllers").setLevel(logging.WARNING)  # nor a "bound" line per pipeline
     try:

@@ -96,8 +96,8 @@ class DecodeOptions:
     def validate(self) -> None:
         if self.cache not in ("grid", "none"):
             raise ValueError(f"cache: expected 'grid' or 'none', got {self.cache!r}")
-        if self.grid_cells < 2:
-            raise ValueError("grid_cells: must be at least 2")
+        if not 2 <= self.grid_cells <= MAX_CELLS:  # a grid is cells^2 decoded patches in memory
+            raise ValueError(f"grid_cells: must be between 2 and {MAX_CELLS}")
         if self.torch_threads < 1:
             raise ValueError("torch_threads: must be at least 1")
         if self.device not in ("cpu", "cuda"):
@@ -105,6 +105,7 @@ class DecodeOptions:
 
 
 GRID_BATCH = 2  # latents decoded per call while building a grid
+MAX_CELLS = 129  # 16,641 decoded patches per region (1.6 GB of 8-bit 320 x 102 eyes): more is a mistake
 
 
 class GridCancelled(Exception):

@@ -10,6 +10,7 @@ One status line a second goes to the log.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
@@ -18,7 +19,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -37,7 +38,7 @@ from facerig.control.calibration import CalibrationHub
 from facerig.control.midimap import LearnHub
 from facerig.control.source import Controller, ControllerContext
 from facerig.control.state import ControlSnapshot, ControlState
-from facerig.errors import FacerigError
+from facerig.errors import ConfigError, FacerigError
 from facerig.head import Head
 from facerig.registry import CONTROLLERS, SINKS, Registry, load_region_models
 from facerig.render.renderer import head_pivot, pose_matrix
@@ -67,6 +68,17 @@ class _Stats:
         if len(recent) < 2:
             return float(len(recent)) / window
         return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-9)
+
+
+@contextlib.contextmanager
+def _plugin_options(table: str, index: int, inst: Any) -> Iterator[None]:
+    """A plugin whose options do not convert (``max_packet = "big"``) fails with one line naming the
+    config entry, not a traceback from inside the plugin."""
+    try:
+        yield
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"serve config: [[{table}]] entry {index + 1} ({inst.plugin} on {inst.endpoint}): "
+                          f"bad option ({exc})") from None
 
 
 class Server:
@@ -169,13 +181,17 @@ class Server:
                 else:
                     opts = self._arkit_opts(cls, self._controller_options(key))
                     self._start_controller(cls(value, context, opts))
-            for inst in cfg.controllers:
+            for i, inst in enumerate(cfg.controllers):
                 cls = self.registry.get(CONTROLLERS, inst.plugin)
-                self._start_controller(cls(inst.endpoint, context, self._arkit_opts(cls, inst.options)))
-            for inst in cfg.outputs:
+                with _plugin_options("controllers", i, inst):
+                    controller = cls(inst.endpoint, context, self._arkit_opts(cls, inst.options))
+                self._start_controller(controller)
+            for i, inst in enumerate(cfg.outputs):
                 cls = self.registry.get(SINKS, inst.plugin)
-                self._start_sink(cls(inst.endpoint, topology, cfg.sinks.queue_size,
-                                     self._arkit_opts(cls, {**sink_opts, **inst.options})))
+                with _plugin_options("outputs", i, inst):
+                    sink = cls(inst.endpoint, topology, cfg.sinks.queue_size,
+                               self._arkit_opts(cls, {**sink_opts, **inst.options}))
+                self._start_sink(sink)
         except BaseException:
             self.close()
             raise

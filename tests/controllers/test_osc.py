@@ -520,3 +520,14 @@ def test_bind_failure_names_the_address_and_flag():
 def test_bad_endpoint_is_one_clear_error(endpoint):
     with pytest.raises(FacerigError, match="--osc"):
         OSCController(endpoint, ControllerContext(make_state())).start()
+
+
+@pytest.mark.parametrize("option,value,message", [
+    ("max_packet", 1 << 30, "max_packet: .* must be 16 to 16777216"),
+    ("max_packet", 8, "max_packet"),
+    ("max_connections", 100_000, "max_connections"),
+    ("rcvbuf", 1 << 40, "rcvbuf"),
+])
+def test_settings_that_raise_what_a_sender_can_make_facerig_hold_have_upper_bounds(option, value, message):
+    with pytest.raises(ValueError, match=message):
+        make(**{option: value})

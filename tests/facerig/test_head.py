@@ -114,3 +114,44 @@ def test_corrupt_mesh_file(head_dir):
 def test_missing_head_toml(tmp_path):
     with pytest.raises(ConfigError, match="head.toml: no such file"):
         load_head(tmp_path)
+
+
+# -- a head folder is outside data: it names only files inside itself (issue 15) --------------------------
+@pytest.mark.parametrize("old,new,message", [
+    ('file = "texture.png"', 'file = "/etc/passwd"', "texture.file: '/etc/passwd' must be a path inside the folder"),
+    ('file = "texture.png"', 'file = "../texture.png"', "texture.file: '../texture.png' must be a path inside"),
+    ('file = "mesh.safetensors"', 'file = "sub/../../mesh.safetensors"', "mesh.file: 'sub/../../mesh.safetensors'"),
+    ('path = "regions/eyes"', 'path = "/tmp"', "regions[0].path: '/tmp' must be a path inside the folder"),
+])
+def test_paths_outside_the_head_folder_are_refused(head_dir, old, new, message):
+    edit_toml(head_dir, old, new)
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        load_head(head_dir)
+
+
+def test_a_symlink_out_of_the_head_folder_is_refused(head_dir, tmp_path):
+    outside = tmp_path / "elsewhere.png"
+    shutil.copy(head_dir / "texture.png", outside)
+    (head_dir / "link.png").symlink_to(outside)
+    edit_toml(head_dir, 'file = "texture.png"', 'file = "link.png"')
+    with pytest.raises(ConfigError, match="texture.file: 'link.png' leads outside the folder"):
+        load_head(head_dir)
+    (head_dir / "inner.png").symlink_to(head_dir / "texture.png")  # a link that stays inside is fine
+    edit_toml(head_dir, 'file = "link.png"', 'file = "inner.png"')
+    assert load_head(head_dir).texture.shape == (128, 128, 3)
+
+
+def test_a_png_whose_header_claims_a_huge_image_is_one_clear_error(head_dir):
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", 30000, 30000, 8, 2, 0, 0, 0)  # 30000 x 30000 RGB, no pixel data behind it
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"")) + chunk(b"IEND", b"")
+    (head_dir / "texture.png").write_bytes(png)
+    # Pillow refuses it as a decompression bomb before facerig's own limit of 16384 a side would
+    with pytest.raises(ConfigError, match=r"texture.file: .*(claims 30000x30000|DecompressionBombError)") as err:
+        load_head(head_dir)
+    assert "\n" not in str(err.value)

@@ -177,3 +177,10 @@ def test_closing_during_a_grid_build_cancels_it(synthetic_head, tmp_path, caplog
     assert not list((tmp_path / "grids").glob("*.safetensors"))  # nothing half-built was cached
     assert all(isinstance(s, ExactSource) for s in server.preparer.sources.values())
     assert any("latent grid build cancelled" in r.getMessage() for r in caplog.records), caplog.text
+
+
+@pytest.mark.parametrize("cells", [1, 130, 10_000])
+def test_grid_cells_are_bounded_both_ways(cells):
+    with pytest.raises(ValueError, match="grid_cells: must be between 2 and 129"):
+        DecodeOptions(grid_cells=cells).validate()
+    DecodeOptions(grid_cells=129).validate()

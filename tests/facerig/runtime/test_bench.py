@@ -139,3 +139,13 @@ def test_bench_on_cuda_without_a_gpu_is_one_clear_line(synthetic_head, capsys):
     assert main(["bench", "--head", str(synthetic_head), "--device", "cuda", "--frames", "2"]) == 1
     err = capsys.readouterr().err
     assert "CUDA" in err and "Traceback" not in err
+
+
+def test_bench_refuses_an_unwritable_json_path_before_the_run(synthetic_head, tmp_path, capsys):
+    (tmp_path / "a_file").write_text("x")
+    assert main(["bench", "--head", str(synthetic_head), "--json", str(tmp_path / "a_file" / "out.json")]) == 1
+    err = capsys.readouterr().err
+    assert "--json" in err and "cannot be written" in err and err.count("\n") == 1
+    assert main(["bench", "--head", str(synthetic_head), "--json", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "--json" in err and "is a folder" in err and err.count("\n") == 1
