@@ -133,8 +133,13 @@ def coarse_depth_buffer(vertices_cam: np.ndarray, triangles: np.ndarray, camera:
     px = camera.project_camera(vertices_cam) / stride
     depth = vertices_cam[:, 2]
     w, h = -(-camera.width // stride), -(-camera.height // stride)
-    tri, bary = rasterize(px[triangles], w, h, depth=-depth[triangles])
-    zc = np.where(tri >= 0, np.einsum("hwk,hwk->hw", bary, depth[triangles[np.maximum(tri, 0)]]), np.inf)
+    # Only the triangles that face the camera: a texel must face it to be sampled at all, and what hides
+    # one on a face mesh (the nose, a cheek) faces the camera too; half the triangles, half the work.
+    v = vertices_cam[triangles]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    front = np.asarray(triangles)[np.einsum("td,td->t", n, v.mean(1)) < 0.0]
+    tri, bary = rasterize(px[front], w, h, depth=-depth[front])
+    zc = np.where(tri >= 0, np.einsum("hwk,hwk->hw", bary, depth[front[np.maximum(tri, 0)]]), np.inf)
     if not expand:
         return zc
     return np.repeat(np.repeat(zc, stride, 0), stride, 1)[: camera.height, : camera.width]
