@@ -295,12 +295,23 @@ def _json_default(value: Any) -> Any:
 
 
 # -- transport -----------------------------------------------------------------------------------------
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    try:
+        return ipaddress.ip_address(host.split("%")[0]).is_loopback
+    except ValueError:
+        return False
+
+
 class OSCController(Controller):
     """OSC over UDP and TCP on one port; see the module docstring for bundles and time tags.
 
     Options: ``bundle_timetags`` (False), ``bundle_max_ahead_s`` (60: later time tags are dropped as
     ``timetag_too_far`` so a wrong clock cannot fill the schedule), ``tcp`` (True),
-    ``max_connections`` (16), ``max_packet`` (65536 bytes), ``rcvbuf`` (4 MiB).
+    ``max_connections`` (16), ``max_packet`` (65536 bytes), ``rcvbuf`` (4 MiB), ``tcp_idle_s`` (120: a TCP
+    client that sends nothing this long is closed, ``tcp_idle_closed``; 0 never), ``udp_reply_factor`` (8:
+    a UDP reply to a sender beyond loopback is at most this many times its request, ``reply_too_large``).
     """
 
     name: ClassVar[str] = "osc"
@@ -318,6 +329,12 @@ class OSCController(Controller):
         self.max_connections = int(opts.get("max_connections", 16))
         self.max_packet = int(opts.get("max_packet", wire.MAX_PACKET))
         self.rcvbuf = int(opts.get("rcvbuf", 4 << 20))
+        self.tcp_idle_s = float(opts.get("tcp_idle_s", 120.0))  # a TCP client silent this long is closed (0: never)
+        self.udp_reply_factor = int(opts.get("udp_reply_factor", 8))  # non-loopback: reply <= factor x request
+        if not (self.tcp_idle_s >= 0 and math.isfinite(self.tcp_idle_s)):
+            raise ValueError(f"tcp_idle_s: {self.tcp_idle_s}; must be a finite number of seconds >= 0")
+        if not 1 <= self.udp_reply_factor <= 1000:
+            raise ValueError(f"udp_reply_factor: {self.udp_reply_factor}; must be 1 to 1000")
         # Upper bounds: each raises what one sender can make facerig hold (SPEC §4 leaves them open).
         if not 16 <= self.max_packet <= 16 << 20:
             raise ValueError(f"max_packet: {self.max_packet} bytes; must be 16 to {16 << 20} (16 MiB)")
@@ -445,7 +462,27 @@ class OSCController(Controller):
                 continue
             if self.stopping.is_set():
                 return
-            self.handle_packet(data, lambda b, peer=peer: sock.sendto(b, peer))
+            size = len(data)
+            self.handle_packet(data, lambda b, peer=peer, n=size: self._udp_reply(sock, peer, n, b))
+
+    def _udp_reply(self, sock: Any, peer: Any, request_bytes: int, reply: bytes) -> None:
+        """Send a UDP reply; to a sender beyond loopback only one of at most ``udp_reply_factor`` times
+        its request's size (a few-byte ``/facerig/status`` would otherwise ask for kilobytes sent to
+        whatever address the datagram claims: an amplifier).  A larger one is counted and replaced by a
+        short one at the same address, whose JSON says to ask over TCP (SPEC §5 keeps the address space:
+        ``/facerig/status s`` with ``{"error": ...}``)."""
+        limit = self.udp_reply_factor * max(request_bytes, 1)
+        if len(reply) > limit and not _is_loopback(peer[0]):
+            self.count("reply_too_large")
+            try:
+                address = wire.decode_packet(reply)[0].address
+            except (wire.OSCDecodeError, IndexError):
+                return
+            note = json.dumps({"error": "reply too large for UDP beyond loopback: ask over TCP"})
+            reply = wire.encode_message(address, [note])
+            if len(reply) > limit:
+                return
+        sock.sendto(reply, peer)
 
     def _accept_loop(self) -> None:
         lsock = self._tcp
@@ -485,6 +522,7 @@ class OSCController(Controller):
         """One TCP client: framing from its first byte, replies framed the same way."""
         decoder = wire.StreamDecoder(max_packet=self.max_packet)
         conn.settimeout(POLL_S)
+        last = time.monotonic()
 
         def reply(packet: bytes) -> None:
             conn.sendall(wire.frame(packet, decoder.framing or wire.LENGTH))
@@ -494,11 +532,15 @@ class OSCController(Controller):
                 try:
                     data = conn.recv(65536)
                 except TimeoutError:
+                    if self.tcp_idle_s and time.monotonic() - last > self.tcp_idle_s:
+                        self.count("tcp_idle_closed")  # an idle client would hold a slot for ever
+                        return
                     continue
                 except OSError:
                     return
                 if not data:
                     return
+                last = time.monotonic()
                 try:
                     packets = decoder.feed(data)
                 except wire.FramingError as e:

@@ -531,3 +531,46 @@ def test_bad_endpoint_is_one_clear_error(endpoint):
 def test_settings_that_raise_what_a_sender_can_make_facerig_hold_have_upper_bounds(option, value, message):
     with pytest.raises(ValueError, match=message):
         make(**{option: value})
+
+
+def test_an_idle_tcp_client_is_closed_and_its_slot_freed(monkeypatch):
+    monkeypatch.setattr("facerig_controllers.osc.POLL_S", 0.05)
+    ctrl, state = make(max_connections=1, tcp_idle_s=0.3)
+    ctrl.start()
+    try:
+        idle = socket.create_connection(ctrl.address, timeout=2)
+        assert wait_for(lambda: ctrl.stats().get("tcp_idle_closed") == 1)
+        idle.settimeout(2)
+        assert idle.recv(10) == b""  # facerig closed it
+        idle.close()
+        busy = socket.create_connection(ctrl.address, timeout=2)  # the one slot is free again
+        busy.sendall(osc.frame_length_prefixed(msg("/facerig/mouth/x", 1.0)))
+        assert wait_for(lambda: state.snapshot().targets["mouth"] == (1.0, 0.0))
+        busy.close()
+    finally:
+        ctrl.stop()
+
+
+class _Sent:
+    def __init__(self) -> None:
+        self.sent: list[tuple[bytes, object]] = []
+
+    def sendto(self, data: bytes, peer: object) -> None:
+        self.sent.append((data, peer))
+
+
+def test_a_udp_reply_beyond_loopback_is_at_most_a_few_times_its_request():
+    ctrl, _ = make(udp_reply_factor=8)
+    big = osc.encode_message("/facerig/status", ["x" * 5000])  # a /facerig/status reply is several KB
+    far, near = _Sent(), _Sent()
+    ctrl._udp_reply(far, ("192.0.2.7", 9000), 24, big)
+    ctrl._udp_reply(near, ("127.0.0.1", 9000), 24, big)
+    assert near.sent == [(big, ("127.0.0.1", 9000))]  # loopback: anything
+    (data, peer), = far.sent
+    assert len(data) <= 8 * 24 and peer == ("192.0.2.7", 9000)
+    (m,) = osc.decode_packet(data)
+    assert m.address == "/facerig/status" and "ask over TCP" in json.loads(m.args[0])["error"]
+    assert ctrl.stats()["reply_too_large"] == 1
+    small = _Sent()
+    ctrl._udp_reply(small, ("192.0.2.7", 9000), 24, b"y" * 100)  # within 8 x 24
+    assert small.sent == [(b"y" * 100, ("192.0.2.7", 9000))]
