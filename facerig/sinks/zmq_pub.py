@@ -98,7 +98,10 @@ class ZMQPubSink(Sink):
         ms = list(getattr(self, "jpeg_ms", ()))
         jpeg = {"encoded": getattr(self, "jpeg_encoded", 0), "skipped": getattr(self, "jpeg_skipped", 0),
                 "encode_ms_p50": round(float(np.median(ms)), 2) if ms else None}
-        return {**super().stats(), "subscriptions": subs, "jpeg": jpeg}
+        # What the counts can and cannot say: "dropped" is this sink's own queue (and a send refused, which
+        # a PUB socket never does); a subscriber at its high-water mark loses frames inside libzmq without
+        # telling the sender, so the status says so instead of implying 0 (a consumer sees gaps in "seq").
+        return {**super().stats(), "subscriptions": subs, "jpeg": jpeg, "subscriber_drops": "not visible to a PUB socket"}
 
     def _send(self, frame: Frame) -> bool:
         zmq = self._zmq

@@ -105,6 +105,8 @@ def test_unsubscribing_is_counted():
         assert wait_for(lambda: sink.stats()["subscriptions"] == {"frame": 1})
         sub.close(0)
         assert wait_for(lambda: sink.stats()["subscriptions"] == {})
+        # and the status does not imply that no subscriber lost a frame: a PUB socket cannot see that
+        assert sink.stats()["subscriber_drops"] == "not visible to a PUB socket"
     finally:
         stop.set()
         feeder.join()
