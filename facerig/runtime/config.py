@@ -37,6 +37,34 @@ ENDPOINTS: dict[str, tuple[str, str | None]] = {
 }
 
 
+#: The endpoints facerig listens on (binds); the others connect or send to an address.
+LISTENING = ("osc", "vmc", "livelink", "zmq_in", "zmq_pull", "zmq_out", "web")
+
+
+def beyond_loopback(value: str) -> bool:
+    """Whether a listening endpoint (``HOST:PORT`` or ``tcp://HOST:PORT``) accepts more than this machine:
+    a wildcard (``*``, ``0.0.0.0``, ``::``), a non-loopback address, or a host name other than localhost."""
+    import ipaddress
+
+    v = value.split("://", 1)[1] if "://" in value else value
+    host = v.rsplit(":", 1)[0] if ":" in v else v
+    host = host.strip("[]").split("%")[0]
+    if host in ("localhost", "ip6-localhost"):
+        return False
+    if host in ("", "*"):
+        return True
+    try:
+        return not ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return True  # a host name: it may resolve to anything
+
+
+def exposed_endpoints(endpoints: EndpointsConfig) -> dict[str, str]:
+    """The listening endpoints of ``endpoints`` bound beyond loopback (SPEC §4 binds all to 127.0.0.1)."""
+    return {k: getattr(endpoints, k) for k in LISTENING
+            if getattr(endpoints, k) != "none" and beyond_loopback(getattr(endpoints, k))}
+
+
 @dataclass(frozen=True)
 class EndpointsConfig:
     """SPEC §4 defaults; "none" disables one."""

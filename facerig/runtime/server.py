@@ -42,7 +42,7 @@ from facerig.errors import ConfigError, FacerigError
 from facerig.head import Head
 from facerig.registry import CONTROLLERS, SINKS, Registry, load_region_models
 from facerig.render.renderer import head_pivot, pose_matrix
-from facerig.runtime.config import ENDPOINTS, EndpointsConfig, ServeConfig
+from facerig.runtime.config import ENDPOINTS, EndpointsConfig, ServeConfig, exposed_endpoints
 from facerig.runtime.view import ServerView
 from facerig.show.show import Show
 from facerig.sinks.base import Frame, Sink, SinkUnavailable, Topology
@@ -192,6 +192,11 @@ class Server:
                     sink = cls(inst.endpoint, topology, cfg.sinks.queue_size,
                                self._arkit_opts(cls, {**sink_opts, **inst.options}))
                 self._start_sink(sink)
+            exposed = exposed_endpoints(cfg.endpoints)
+            if exposed:
+                log.warning("listening beyond loopback: %s: other machines can drive the face or read its "
+                            "frames (SPEC §4 binds every endpoint to 127.0.0.1)",
+                            ", ".join(f"{k} {v}" for k, v in exposed.items()))
         except BaseException:
             self.close()
             raise
@@ -519,6 +524,7 @@ class Server:
             "show": self.show.status() if self.show is not None else None,
             "plate": self.plate_info,
             "outputs_off": dict(self.outputs_off),
+            "beyond_loopback": exposed_endpoints(self.config.endpoints),
         }
         with self._status_lock:
             self._status = status
@@ -536,7 +542,7 @@ class Server:
         return (f"fps {st.get('fps', 0):5.1f} | frame {st.get('frame_ms_p50', 0):5.1f} ms "
                 f"(p99 {st.get('frame_ms_p99', 0):5.1f}) | latency {'-' if lat is None else f'{lat:.1f} ms'} "
                 f"| dropped {drops} | bad {bad}{_holders(st.get('mixer'))}{_show_line(st.get('show'))}"
-                f"{_web_line(st.get('sources', {}).get('web'))}")
+                f"{_web_line(st.get('sources', {}).get('web'))}{_exposed_line(st.get('beyond_loopback'))}")
 
 
 def plate_for(value: str, head: Head) -> tuple[str | None, np.ndarray | None]:
@@ -554,6 +560,14 @@ def plate_for(value: str, head: Head) -> tuple[str | None, np.ndarray | None]:
                               f"'plate'); name an image file")
         return str(path), read_plate(path, "--plate head:")
     return value, read_plate(value)
+
+
+def _exposed_line(exposed: dict[str, str] | None) -> str:
+    """`` | WARNING beyond loopback: osc=0.0.0.0:9000`` for every listening endpoint another machine can
+    reach (each line, not only at start: a show runs for hours and the first lines scroll away)."""
+    if not exposed:
+        return ""
+    return " | WARNING beyond loopback: " + " ".join(f"{k}={v}" for k, v in exposed.items())
 
 
 def _web_line(web: dict[str, Any] | None) -> str:

@@ -87,3 +87,24 @@ def test_serve_config_rejects_bad_values(tmp_path):
     p.write_text("[endpoints]\nosc = 9000\n")
     with pytest.raises(ConfigError, match="serve.toml: endpoints.osc: expected a string"):
         load_serve_config(p)
+
+
+@pytest.mark.parametrize("value,beyond", [
+    ("127.0.0.1:9000", False), ("localhost:9000", False), ("[::1]:9000", False), ("tcp://127.0.0.1:5556", False),
+    ("0.0.0.0:9000", True), ("tcp://*:5556", True), ("[::]:9000", True), ("192.168.1.20:9000", True),
+    ("show-pc.local:9000", True), ("tcp://10.0.0.2:5557", True),
+])
+def test_listening_endpoints_beyond_loopback_are_recognised(value, beyond):
+    from facerig.runtime.config import beyond_loopback
+
+    assert beyond_loopback(value) is beyond
+
+
+def test_the_defaults_expose_nothing_and_a_wildcard_is_named():
+    import dataclasses
+
+    from facerig.runtime.config import EndpointsConfig, exposed_endpoints
+
+    assert exposed_endpoints(EndpointsConfig()) == {}
+    cfg = dataclasses.replace(EndpointsConfig(), osc="0.0.0.0:9000", zmq_out="tcp://*:5556", vmc_out="10.0.0.9:39539")
+    assert exposed_endpoints(cfg) == {"osc": "0.0.0.0:9000", "zmq_out": "tcp://*:5556"}  # vmc_out sends, never listens
