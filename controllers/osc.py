@@ -295,6 +295,29 @@ def _json_default(value: Any) -> Any:
 
 
 # -- transport -----------------------------------------------------------------------------------------
+def _networks(values: Any) -> tuple[Any, ...]:
+    """The ``allow`` option: addresses or networks ("10.0.0.7", "192.168.1.0/24"); ValueError otherwise."""
+    import ipaddress
+
+    if isinstance(values, str):
+        values = [values]
+    return tuple(ipaddress.ip_network(str(v), strict=False) for v in values)
+
+
+def _allowed(networks: tuple[Any, ...], host: str) -> bool:
+    import ipaddress
+
+    if not networks:
+        return True
+    try:
+        addr = ipaddress.ip_address(host.split("%")[0])
+    except ValueError:
+        return False
+    if addr.version == 6 and addr.ipv4_mapped is not None:
+        addr = addr.ipv4_mapped
+    return any(addr.version == n.version and addr in n for n in networks)
+
+
 def _is_loopback(host: str) -> bool:
     import ipaddress
 
@@ -311,7 +334,8 @@ class OSCController(Controller):
     ``timetag_too_far`` so a wrong clock cannot fill the schedule), ``tcp`` (True),
     ``max_connections`` (16), ``max_packet`` (65536 bytes), ``rcvbuf`` (4 MiB), ``tcp_idle_s`` (120: a TCP
     client that sends nothing this long is closed, ``tcp_idle_closed``; 0 never), ``udp_reply_factor`` (8:
-    a UDP reply to a sender beyond loopback is at most this many times its request, ``reply_too_large``).
+    a UDP reply to a sender beyond loopback is at most this many times its request, ``reply_too_large``),
+    ``allow`` (addresses or networks; a datagram or connection from elsewhere is dropped as ``not_allowed``).
     """
 
     name: ClassVar[str] = "osc"
@@ -331,6 +355,7 @@ class OSCController(Controller):
         self.rcvbuf = int(opts.get("rcvbuf", 4 << 20))
         self.tcp_idle_s = float(opts.get("tcp_idle_s", 120.0))  # a TCP client silent this long is closed (0: never)
         self.udp_reply_factor = int(opts.get("udp_reply_factor", 8))  # non-loopback: reply <= factor x request
+        self.allow = _networks(opts.get("allow") or ())  # () = every sender that can reach the port
         if not (self.tcp_idle_s >= 0 and math.isfinite(self.tcp_idle_s)):
             raise ValueError(f"tcp_idle_s: {self.tcp_idle_s}; must be a finite number of seconds >= 0")
         if not 1 <= self.udp_reply_factor <= 1000:
@@ -462,6 +487,10 @@ class OSCController(Controller):
                 continue
             if self.stopping.is_set():
                 return
+            if not _allowed(self.allow, peer[0]):
+                self.count("received")
+                self.count_bad("not_allowed", f"a datagram from {peer[0]}, not in allow")
+                continue
             size = len(data)
             self.handle_packet(data, lambda b, peer=peer, n=size: self._udp_reply(sock, peer, n, b))
 
@@ -501,6 +530,10 @@ class OSCController(Controller):
             if self.stopping.is_set():
                 conn.close()
                 return
+            if not _allowed(self.allow, peer[0]):
+                conn.close()
+                self.count_bad("not_allowed", f"a TCP connection from {peer[0]}, not in allow")
+                continue
             with self._conns_lock:
                 if len(self._conns) >= self.max_connections:
                     refused = True

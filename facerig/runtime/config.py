@@ -97,6 +97,17 @@ class PluginInstance:
 @dataclass(frozen=True)
 class OSCOptions:
     bundle_timetags: bool = False  # apply bundles at their time tag instead of immediately
+    # senders allowed (addresses or networks, e.g. ["192.168.1.0/24"]); () = whoever can reach the port
+    allow: tuple[str, ...] = ()
+
+    def validate(self) -> None:
+        import ipaddress
+
+        for a in self.allow:
+            try:
+                ipaddress.ip_network(a, strict=False)
+            except ValueError:
+                raise ValueError(f"allow: {a!r} is not an address or network (e.g. 192.168.1.0/24)") from None
 
 
 @dataclass(frozen=True)

@@ -229,7 +229,7 @@ class Server:
         """The serve config's table for a built-in endpoint's controller."""
         cfg = self.config
         if key == "osc":
-            return {"bundle_timetags": cfg.osc.bundle_timetags}
+            return {"bundle_timetags": cfg.osc.bundle_timetags, "allow": list(cfg.osc.allow)}
         if key == "midi":
             # The show folder may hold its own midi.toml, which replaces the shipped mapping.
             return {**dataclasses.asdict(cfg.midi), "show_dir": "" if cfg.show == "none" else cfg.show}

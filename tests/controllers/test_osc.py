@@ -574,3 +574,31 @@ def test_a_udp_reply_beyond_loopback_is_at_most_a_few_times_its_request():
     small = _Sent()
     ctrl._udp_reply(small, ("192.0.2.7", 9000), 24, b"y" * 100)  # within 8 x 24
     assert small.sent == [(b"y" * 100, ("192.0.2.7", 9000))]
+
+
+def test_an_allow_list_drops_other_senders_and_counts_them():
+    ctrl, state = make(allow=["10.0.0.0/8"])
+    ctrl.start()
+    try:
+        udp_send(ctrl.address, msg("/facerig/mouth/x", 1.0))
+        assert wait_for(lambda: ctrl.stats().get("bad_by_reason", {}).get("not_allowed") == 1)
+        c = socket.create_connection(ctrl.address, timeout=2)  # TCP from 127.0.0.1: closed at once
+        c.settimeout(2)
+        try:
+            assert c.recv(10) == b""
+        except ConnectionResetError:
+            pass
+        c.close()
+        assert wait_for(lambda: ctrl.stats()["bad_by_reason"]["not_allowed"] == 2)
+        assert state.snapshot().targets["mouth"] == (0.0, 0.0)
+    finally:
+        ctrl.stop()
+    ctrl, state = make(allow=["127.0.0.1", "192.168.1.0/24"])
+    ctrl.start()
+    try:
+        udp_send(ctrl.address, msg("/facerig/mouth/x", 1.0))
+        assert wait_for(lambda: state.snapshot().targets["mouth"] == (1.0, 0.0))
+    finally:
+        ctrl.stop()
+    with pytest.raises(ValueError):
+        make(allow=["not-an-address"])

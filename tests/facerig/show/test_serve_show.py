@@ -186,6 +186,7 @@ def test_without_a_show_folder_nothing_is_created_and_show_commands_are_counted(
     proc, osc, _ = serve(tmp_path / "absent")
     try:
         assert wait_for(lambda: proc.poll() is not None or answers(osc))
+        assert proc.poll() is None, proc.communicate()
         send("/facerig/cue/go", ["1"], to=f"127.0.0.1:{osc}")
         assert wait_for(lambda: server_status(osc)["sources"]["osc"]["bad_by_reason"].get("unknown_cue") == 1)
         assert not (tmp_path / "absent").exists()
