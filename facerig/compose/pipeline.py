@@ -192,7 +192,16 @@ class Preparer:
         self.always = always  # decode every region every frame (the naive reference pipeline)
         self.decoded: dict[str, np.ndarray] = {}
         self.decodes = 0
+        self.faults: dict[str, dict[str, int]] = {}  # region -> reason -> count (a plugin that raised, NaN out)
         self.lock = threading.Lock()  # held while the compositor is written; status reads take it
+
+    def _fault(self, name: str, reason: str, detail: str) -> None:
+        """A region's decode failed: its last good output stays on the face; counted, logged once per reason."""
+        counts = self.faults.setdefault(name, {})
+        counts[reason] = counts.get(reason, 0) + 1
+        if counts[reason] == 1:
+            log.warning("region %s: %s (%s); its last good output stays, later ones are counted in the status",
+                        name, reason, detail)
 
     def prepare(self, snapshot: ControlSnapshot) -> Prepared:
         t0 = time.perf_counter()
@@ -207,7 +216,19 @@ class Preparer:
                 last = self.decoded.get(name)
                 if not self.always and last is not None and np.array_equal(last, z):
                     continue
-                patch, verts, d_ms, b_ms = source.get(z)
+                # A region plugin must not stop the show: an exception or a non-finite output keeps the
+                # region's last good patch and vertices (this latent is not tried again until it changes).
+                try:
+                    patch, verts, d_ms, b_ms = source.get(z)
+                except Exception as exc:  # noqa: BLE001 - any plugin failure is contained and reported
+                    self.decoded[name] = z
+                    self._fault(name, "decode_raised", f"{type(exc).__name__}: {exc}")
+                    continue
+                if (patch is not None and not np.isfinite(patch).all()) or (
+                        verts is not None and not np.isfinite(verts).all()):
+                    self.decoded[name] = z
+                    self._fault(name, "not_finite", "NaN or infinity in the decoded patch or vertices")
+                    continue
                 t1 = time.perf_counter()
                 out = self.compositor.store(name, patch, verts)
                 blend += b_ms + (time.perf_counter() - t1) * 1e3

@@ -525,6 +525,7 @@ class Server:
             "plate": self.plate_info,
             "outputs_off": dict(self.outputs_off),
             "beyond_loopback": exposed_endpoints(self.config.endpoints),
+            "region_faults": {r: dict(c) for r, c in list(self.preparer.faults.items())},
         }
         with self._status_lock:
             self._status = status
@@ -542,7 +543,8 @@ class Server:
         return (f"fps {st.get('fps', 0):5.1f} | frame {st.get('frame_ms_p50', 0):5.1f} ms "
                 f"(p99 {st.get('frame_ms_p99', 0):5.1f}) | latency {'-' if lat is None else f'{lat:.1f} ms'} "
                 f"| dropped {drops} | bad {bad}{_holders(st.get('mixer'))}{_show_line(st.get('show'))}"
-                f"{_web_line(st.get('sources', {}).get('web'))}{_exposed_line(st.get('beyond_loopback'))}")
+                f"{_web_line(st.get('sources', {}).get('web'))}{_faults_line(st.get('region_faults'))}"
+                f"{_exposed_line(st.get('beyond_loopback'))}")
 
 
 def plate_for(value: str, head: Head) -> tuple[str | None, np.ndarray | None]:
@@ -560,6 +562,13 @@ def plate_for(value: str, head: Head) -> tuple[str | None, np.ndarray | None]:
                               f"'plate'); name an image file")
         return str(path), read_plate(path, "--plate head:")
     return value, read_plate(value)
+
+
+def _faults_line(faults: dict[str, dict[str, int]] | None) -> str:
+    """`` | region faults eyes=3`` when a region plugin raised or gave NaN (its last good output stays)."""
+    if not faults:
+        return ""
+    return " | region faults " + " ".join(f"{r}={sum(c.values())}" for r, c in faults.items())
 
 
 def _exposed_line(exposed: dict[str, str] | None) -> str:

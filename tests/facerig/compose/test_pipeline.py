@@ -184,3 +184,62 @@ def test_grid_cells_are_bounded_both_ways(cells):
     with pytest.raises(ValueError, match="grid_cells: must be between 2 and 129"):
         DecodeOptions(grid_cells=cells).validate()
     DecodeOptions(grid_cells=129).validate()
+
+
+class _Region:
+    roi = (0, 0, 2, 2)
+
+
+class _Compositor:
+    """What Preparer uses of a compositor: store, regions, vertices."""
+
+    def __init__(self) -> None:
+        self.regions = {"eyes": _Region(), "mouth": _Region()}
+        self.vertices = np.zeros((3, 3), np.float32)
+        self.stored: dict[str, np.ndarray] = {}
+
+    def store(self, name, patch, verts):
+        self.stored[name] = patch
+        return (patch * 255).astype(np.uint8)
+
+
+class _Source:
+    kind = "exact"
+
+    def __init__(self, behaviour: str) -> None:
+        self.behaviour, self.calls = behaviour, 0
+
+    def get(self, z):
+        self.calls += 1
+        if self.behaviour == "raise" and z[0] > 0.5:
+            raise RuntimeError("the plugin broke")
+        patch = np.full((2, 2, 3), float(z[0]) / 4, np.float32)
+        if self.behaviour == "nan" and z[0] > 0.5:
+            patch[0, 0, 0] = np.nan
+        return patch, np.zeros((1, 3), np.float32), 0.1, 0.1
+
+
+def _snapshot(eyes: float, mouth: float):
+    from facerig.control.state import ControlSnapshot
+
+    return ControlSnapshot(latents={"eyes": (eyes, 0.0), "mouth": (mouth, 0.0)},
+                           targets={"eyes": (eyes, 0.0), "mouth": (mouth, 0.0)}, control_seq=0, control_t=0.0, applied=0)
+
+
+def test_a_region_plugin_that_raises_or_gives_nan_keeps_its_last_good_output():
+    from facerig.compose.pipeline import Preparer
+
+    comp = _Compositor()
+    raising, nan = _Source("raise"), _Source("nan")
+    prep = Preparer(comp, {"eyes": raising, "mouth": nan})
+    prep.prepare(_snapshot(0.4, 0.4))  # both fine
+    good_eyes, good_mouth = comp.stored["eyes"].copy(), comp.stored["mouth"].copy()
+    out = prep.prepare(_snapshot(1.0, 1.0))  # eyes raises, mouth gives NaN: neither is stored
+    assert set(out.texels) == set()
+    np.testing.assert_array_equal(comp.stored["eyes"], good_eyes)
+    np.testing.assert_array_equal(comp.stored["mouth"], good_mouth)
+    assert prep.faults == {"eyes": {"decode_raised": 1}, "mouth": {"not_finite": 1}}
+    prep.prepare(_snapshot(1.0, 1.0))  # the same failing latents are not tried again every frame
+    assert raising.calls == 2 and nan.calls == 2
+    out = prep.prepare(_snapshot(0.2, 0.3))  # and the regions recover when the latents move on
+    assert set(out.texels) == {"eyes", "mouth"} and comp.stored["eyes"][0, 0, 0] == pytest.approx(0.05)
