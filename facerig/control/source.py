@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import socket
 import threading
+import time
 from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable, Mapping
@@ -109,6 +110,9 @@ class ControllerContext:
     calibration: Any = None  # facerig.control.calibration.CalibrationHub: /facerig/calibrate for the capture source
 
 
+RESTART_MIN_S, RESTART_MAX_S, RESTART_RESET_S = 0.1, 5.0, 10.0  # a dead controller loop's restart backoff
+
+
 class Controller(ABC):
     """A source of control events running in its own named thread(s)."""
 
@@ -151,11 +155,25 @@ class Controller(ABC):
             t.start()
 
     def _guard(self, target: Callable[[], None]) -> None:
-        try:
-            target()
-        except Exception:  # noqa: BLE001 - a crashed receive loop is logged; the server keeps running
-            if not self.stopping.is_set():
-                log.exception("controller %s stopped after an error", self.name)
+        """Run a loop; one that dies of an exception is started again after a backoff (0.1 s doubling to
+        5 s, back to 0.1 s once it has run 10 s) and counted as ``thread_restarts``, so a bug that one input
+        triggers costs a moment of that source, not the rest of the show."""
+        delay = RESTART_MIN_S
+        while not self.stopping.is_set():
+            started = time.monotonic()
+            try:
+                target()
+                return  # a loop that returns is done (it saw stopping, or its source ended)
+            except Exception:  # noqa: BLE001 - logged and restarted; the server keeps running
+                if self.stopping.is_set():
+                    return
+                self.count("thread_restarts")
+                if time.monotonic() - started > RESTART_RESET_S:
+                    delay = RESTART_MIN_S
+                log.exception("controller %s: a loop died; starting it again in %.1f s", self.name, delay)
+            if self.stopping.wait(delay):
+                return
+            delay = min(delay * 2, RESTART_MAX_S)
 
     def stop(self, timeout: float = 1.0) -> None:
         self.stopping.set()

@@ -84,6 +84,7 @@ class Sink(ABC):
         self.dropped = 0  # frames dropped from the queue because the sink fell behind
         self.sent = 0
         self.send_dropped = 0  # frames the transport itself refused (e.g. a subscriber at its HWM)
+        self.send_errors = 0  # of those, the frames whose send raised
         # How long each of the last sends took (ms), through the transport's own send call: the cost of
         # publishing, which runs here, beside the render loop (``facerig bench`` reports it as publish_ms).
         self.send_ms: collections.deque[float] = collections.deque(maxlen=1000)
@@ -135,9 +136,11 @@ class Sink(ABC):
                     self.sent += 1
                 else:
                     self.send_dropped += 1
-            except Exception:  # noqa: BLE001 - a failing consumer is logged, the loop goes on
+            except Exception as exc:  # noqa: BLE001 - a failing consumer is counted, the loop goes on
                 self.send_dropped += 1
-                log.exception("sink %s failed to send a frame", self.name)
+                self.send_errors += 1
+                if self.send_errors <= 3 or self.send_errors % 1000 == 0:  # not a traceback 30 times a second
+                    log.exception("sink %s failed to send a frame (%d so far): %s", self.name, self.send_errors, exc)
 
     def stop(self, timeout: float = 1.0) -> None:
         with self._cond:
@@ -150,4 +153,4 @@ class Sink(ABC):
 
     def stats(self) -> dict[str, int]:
         return {"sent": self.sent, "dropped": self.dropped + self.send_dropped,
-                "queue_dropped": self.dropped, "send_dropped": self.send_dropped}
+                "queue_dropped": self.dropped, "send_dropped": self.send_dropped, "send_errors": self.send_errors}
