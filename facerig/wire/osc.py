@@ -102,10 +102,14 @@ def encode_message(address: str, args: Iterable[int | float | str] = ()) -> byte
     """One OSC message datagram.  ints go as ``i`` (``h`` past 32 bits), floats as ``f``, str as ``s``."""
     if not isinstance(address, str) or not address.startswith("/"):
         raise ValueError(f"OSC address must start with '/', got {address!r}")
+    if "\0" in address:
+        raise ValueError(f"OSC address {address!r} contains a NUL character (OSC strings end at one)")
     builder = osc_message_builder.OscMessageBuilder(address=address)
     for arg in args:
         if isinstance(arg, bool) or not isinstance(arg, (int, float, str)):
             raise ValueError(f"OSC argument must be an int, float or str, got {type(arg).__name__}")
+        if isinstance(arg, str) and "\0" in arg:  # python-osc would build it, then fail to parse its own bytes
+            raise ValueError(f"OSC string argument {arg!r} contains a NUL character (OSC strings end at one)")
         if isinstance(arg, int) and not -(2**63) <= arg < 2**63:
             raise ValueError(f"OSC integer argument {arg} does not fit in 64 bits")
         builder.add_arg(arg)
