@@ -204,3 +204,18 @@ def _is_table(v: Any) -> bool:
 
 def _is_table_array(v: Any) -> bool:
     return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+#: Upper bounds on the tensor files facerig reads whole into memory (safetensors' loader reads every
+#: tensor): a folder from elsewhere must not be able to exhaust memory before anything is checked.
+MAX_MODEL_BYTES = 2 << 30  # a region model's weights (the paper preset's VAE is about 40 MB)
+MAX_MESH_BYTES = 1 << 30  # a head's mesh and deformation basis
+MAX_ARRAYS_BYTES = 16 << 30  # a dataset's per-clip region arrays (a long clip at texture 1024)
+
+
+def check_size(path: Path, limit: int, what: str) -> None:
+    """ConfigError when ``path`` is larger than ``limit`` bytes (``what`` names the kind of file).  A missing
+    file is left to the caller (FileNotFoundError), which says it in its own words."""
+    size = Path(path).stat().st_size
+    if size > limit:
+        raise ConfigError(f"{path}: {size:,} bytes, larger than a {what} may be ({limit:,}); refused before reading")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facerig.config import dump_toml, from_table, read_toml, to_table
+from facerig.config import MAX_MESH_BYTES, check_size, dump_toml, from_table, read_toml, to_table
 from facerig.errors import ConfigError
 
 HEAD_FILE = "head.toml"
@@ -188,6 +188,7 @@ def _read_mesh(path: Path, where: str) -> dict[str, np.ndarray]:
 
     if not path.is_file():
         raise ConfigError(f"{where}: file {path} does not exist")
+    check_size(path, MAX_MESH_BYTES, "head mesh")
     try:
         return load_file(str(path))
     except (SafetensorError, OSError, ValueError) as exc:

@@ -9,7 +9,7 @@ loops over ``encode``, ``to`` is a no-op, no reduced-precision decode, not train
 trains any plugin that implements :meth:`RegionModel.from_training`, handing it a :class:`TrainingData`
 and a :class:`TrainingContext`.
 
-This module imports numpy only, so plugin discovery stays light.
+This module imports numpy and facerig.config only, so plugin discovery stays light.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 
 from facerig import __version__
-from facerig.errors import FacerigError, PluginError
+from facerig.config import MAX_MODEL_BYTES, check_size
+from facerig.errors import ConfigError, FacerigError, PluginError
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -289,9 +290,12 @@ class RegionModel(ABC):
                 f"facerig's {cls.plugin_name} plugin reads ({cls.format_version})"
             )
         try:
+            check_size(path / WEIGHTS_FILE, MAX_MODEL_BYTES, "region model's weights file")
             tensors = load_file(str(path / WEIGHTS_FILE))
         except FileNotFoundError:
             raise PluginError(f"{path}: missing {WEIGHTS_FILE}") from None
+        except ConfigError as exc:
+            raise PluginError(str(exc)) from None
         except (SafetensorError, OSError, ValueError) as exc:
             raise PluginError(f"{path / WEIGHTS_FILE}: corrupt or truncated ({exc})") from None
         try:

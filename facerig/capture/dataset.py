@@ -139,7 +139,10 @@ def load_arrays(path: Path) -> dict[str, np.ndarray]:
     from safetensors import SafetensorError
     from safetensors.numpy import load_file
 
+    from facerig.config import MAX_ARRAYS_BYTES, check_size
+
     try:
+        check_size(path, MAX_ARRAYS_BYTES, "dataset arrays file")
         return load_file(str(path))
     except FileNotFoundError:
         raise FacerigError(f"{path}: missing") from None

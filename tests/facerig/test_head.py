@@ -155,3 +155,12 @@ def test_a_png_whose_header_claims_a_huge_image_is_one_clear_error(head_dir):
     with pytest.raises(ConfigError, match=r"texture.file: .*(claims 30000x30000|DecompressionBombError)") as err:
         load_head(head_dir)
     assert "\n" not in str(err.value)
+
+
+def test_a_mesh_file_too_large_to_read_is_refused_before_reading(head_dir):
+    from facerig.config import MAX_MESH_BYTES
+
+    with open(head_dir / "mesh.safetensors", "r+b") as f:
+        f.truncate(MAX_MESH_BYTES + 1)  # sparse: no disk is used
+    with pytest.raises(ConfigError, match="larger than a head mesh may be"):
+        load_head(head_dir)
