@@ -477,7 +477,7 @@ class OSCController(Controller):
         assert sock is not None
         while not self.stopping.is_set():
             try:
-                data, peer = sock.recvfrom(self.max_packet)
+                data, peer = self.recv_datagram(sock, self.max_packet)
             except TimeoutError:
                 continue
             except OSError as e:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import logging
 import socket
+import struct
+import sys
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -110,6 +112,9 @@ class ControllerContext:
     calibration: Any = None  # facerig.control.calibration.CalibrationHub: /facerig/calibrate for the capture source
 
 
+#: Linux's socket option (include/uapi/asm-generic/socket.h: 40) when Python's socket module does not name it.
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
+_CMSG_SPACE = socket.CMSG_SPACE(4) if hasattr(socket, "CMSG_SPACE") else 0
 RESTART_MIN_S, RESTART_MAX_S, RESTART_RESET_S = 0.1, 5.0, 10.0  # a dead controller loop's restart backoff
 
 
@@ -129,6 +134,7 @@ class Controller(ABC):
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
         self._bad: Counter[str] = Counter()
+        self._kernel_drops: int | None = None  # SO_RXQ_OVFL's count, once a UDP socket reports it
 
     # -- hooks ------------------------------------------------------------------------------------
     @abstractmethod
@@ -200,7 +206,10 @@ class Controller(ABC):
 
     def stats(self) -> dict[str, Any]:
         with self._lock:
-            return {"bad": sum(self._bad.values()), "bad_by_reason": dict(self._bad), **self._counts}
+            out = {"bad": sum(self._bad.values()), "bad_by_reason": dict(self._bad), **self._counts}
+        if self._kernel_drops is not None:
+            out["kernel_dropped"] = self._kernel_drops
+        return out
 
     def emit(self, event: ControlEvent, at: float | None = None) -> None:
         """Hand an event to the control state."""
@@ -235,8 +244,25 @@ class Controller(ABC):
         except OSError as e:
             sock.close()
             raise self._fail("bind UDP", host, port, e.strerror or str(e)) from None
+        if SO_RXQ_OVFL is not None:  # Linux: each datagram carries the socket's count of kernel drops
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+                self._kernel_drops = 0
+            except OSError:
+                pass
         sock.settimeout(timeout)
         return sock
+
+    def recv_datagram(self, sock: socket.socket, size: int) -> tuple[bytes, Any]:
+        """``recvfrom`` that also reads the kernel's count of datagrams it dropped for a full receive buffer
+        (``SO_RXQ_OVFL``, where Linux offers it): ``kernel_dropped`` in the stats."""
+        if self._kernel_drops is None:
+            return sock.recvfrom(size)
+        data, ancillary, _flags, peer = sock.recvmsg(size, _CMSG_SPACE)
+        for level, kind, payload in ancillary:
+            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(payload) >= 4:
+                self._kernel_drops = struct.unpack("=I", payload[:4])[0]
+        return data, peer
 
 
 def parse_host_port(value: str, what: str) -> tuple[str, int]:

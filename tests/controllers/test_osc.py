@@ -602,3 +602,28 @@ def test_an_allow_list_drops_other_senders_and_counts_them():
         ctrl.stop()
     with pytest.raises(ValueError):
         make(allow=["not-an-address"])
+
+
+@pytest.mark.skipif(__import__("facerig.control.source", fromlist=["x"]).SO_RXQ_OVFL is None,
+                    reason="SO_RXQ_OVFL is Linux's")
+def test_datagrams_the_kernel_dropped_for_a_full_buffer_are_counted():
+    ctrl, _ = make(rcvbuf=4096)
+    ctrl._open()
+    try:
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        packet = msg("/facerig/eyes/xy", 1.0, 2.0)
+        for _ in range(500):  # far more than a 4 KiB buffer holds: nobody reads yet
+            tx.sendto(packet, ctrl.address)
+        ctrl._udp.settimeout(0.2)
+        got = 0
+        with pytest.raises(TimeoutError):
+            while True:
+                ctrl.recv_datagram(ctrl._udp, 65536)
+                got += 1
+        tx.sendto(packet, ctrl.address)  # the next datagram carries the count of those dropped before it
+        ctrl.recv_datagram(ctrl._udp, 65536)
+        tx.close()
+        assert got + 1 + ctrl.stats()["kernel_dropped"] == 501
+        assert ctrl.stats()["kernel_dropped"] > 0
+    finally:
+        ctrl._close()
