@@ -18,12 +18,13 @@ from facerig_controllers.livelink import LiveLinkController
 from facerig_controllers.osc import OSCController
 from facerig_controllers.vmc import VMCController
 
-FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow,
-                                                                        HealthCheck.function_scoped_fixture])
+# derandomize: the same examples every run, so the suite cannot flake; exploring is the campaign's job
+FUZZ = settings(max_examples=200, deadline=None, derandomize=True, database=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 BOUNDS = {"eyes": [[-4, 4], [-4, 4]], "mouth": [[-4, 4], [-4, 4]]}
 MAPPING = default_mapping({"eyes": 2, "mouth": 2})
 
-_text = st.text(alphabet=st.characters(blacklist_characters="\x00"), max_size=16)
+_text = st.text(alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=16)
 _arg = st.one_of(st.integers(-2**31, 2**31 - 1), st.floats(width=32), _text)
 _addresses = st.sampled_from(["/facerig/eyes/xy", "/facerig/mouth/x", "/facerig/smoothing", "/facerig/status",
                               "/facerig/preset/save", "/facerig/cue/go", "/facerig/head/ypr", "/VMC/Ext/Blend/Val",

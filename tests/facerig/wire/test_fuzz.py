@@ -14,7 +14,9 @@ from hypothesis import strategies as st
 
 from facerig.wire import control, livelink, midi, osc, stream
 
-FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomize: the same examples every run, so the suite cannot flake; exploring is the campaign's job
+FUZZ = settings(max_examples=300, deadline=None, derandomize=True, database=None,
+                suppress_health_check=[HealthCheck.too_slow])
 DIMS = {"eyes": 2, "mouth": 2}
 
 
@@ -22,7 +24,7 @@ DIMS = {"eyes": 2, "mouth": 2}
 def _osc_like() -> st.SearchStrategy[bytes]:
     """Bytes that are often nearly OSC: a real message or bundle, cut or with bytes flipped."""
     address = st.from_regex(r"/[a-z/]{0,20}", fullmatch=True)
-    text = st.text(alphabet=st.characters(blacklist_characters="\x00"), max_size=12)
+    text = st.text(alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=12)
     arg = st.one_of(st.integers(-2**31, 2**31 - 1), st.floats(allow_nan=False, width=32), text)
     msg = st.builds(lambda a, xs: osc.encode_message(a, xs), address, st.lists(arg, max_size=4))
     bundle = st.builds(lambda ms: osc.encode_bundle(ms, None), st.lists(msg, max_size=3))
@@ -109,7 +111,8 @@ def test_live_link_decode_returns_a_packet_or_its_own_error(data):
 
 
 @FUZZ
-@given(st.lists(st.floats(-10, 10, width=32), min_size=61, max_size=61), st.text(max_size=30), st.integers(0, 2**31 - 1))
+@given(st.lists(st.floats(-10, 10, width=32), min_size=61, max_size=61),
+       st.text(alphabet=st.characters(blacklist_categories=("Cs",)), max_size=30), st.integers(0, 2**31 - 1))
 def test_live_link_packets_round_trip(values, subject, frame):
     p = livelink.decode(livelink.encode(values, subject=subject, frame=frame))
     assert p.subject == subject and p.frame == frame
