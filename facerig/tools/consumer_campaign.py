@@ -30,12 +30,6 @@ from pathlib import Path
 from typing import Any
 
 
-def _free_port() -> int:
-    from facerig.runtime.netutil import free_port
-
-    return free_port()
-
-
 class _Subscriber(threading.Thread):
     """A healthy frame subscriber: receives every frame it can, counts frames and seq gaps."""
 
@@ -113,32 +107,11 @@ def _flapper(endpoint: str, stop: threading.Event, counts: dict[str, int]) -> No
         sock.close(0)
 
 
-def _sender(endpoint: str, stop: threading.Event) -> None:
-    import math
-
-    import zmq
-
-    from facerig.wire import control
-
-    sock = zmq.Context.instance().socket(zmq.PUSH)
-    sock.setsockopt(zmq.SNDHWM, 100)
-    sock.setsockopt(zmq.LINGER, 0)
-    sock.connect(endpoint)
-    t0 = time.monotonic()
-    while not stop.wait(0.005):
-        t = time.monotonic() - t0
-        msg = {"eyes": [3 * math.sin(1.3 * t), 3 * math.cos(0.7 * t)], "mouth": [3 * math.sin(0.9 * t), 3 * math.sin(1.7 * t)]}
-        try:
-            sock.send(control.encode_control(msg), zmq.NOBLOCK)
-        except zmq.Again:
-            pass
-    sock.close(0)
-
-
 def campaign(head: Path | None, seconds: float, healthy: int, size: str) -> dict[str, Any]:
-    from facerig.tools.send import send
+    from facerig.tools.serving import free_port, latent_sender, wait_until_up
+    from facerig.tools.serving import status as server_status
 
-    osc, pub, pull = _free_port(), f"tcp://127.0.0.1:{_free_port()}", f"tcp://127.0.0.1:{_free_port()}"
+    osc, pub, pull = free_port(), f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "facerig", "serve", "--osc", f"127.0.0.1:{osc}", "--zmq-out", pub, "--zmq-in",
            "none", "--zmq-pull", pull, "--web", "none", "--vmc", "none", "--midi", "none", "--show", "none",
            "--size", size]
@@ -148,11 +121,7 @@ def campaign(head: Path | None, seconds: float, healthy: int, size: str) -> dict
     stop = threading.Event()
 
     def status() -> dict[str, Any] | None:
-        try:
-            reply = send("/facerig/status", [], to=f"127.0.0.1:{osc}", timeout=2.0)
-        except Exception:  # noqa: BLE001 - not up yet
-            return None
-        return json.loads(reply[1][0]) if reply else None
+        return server_status(osc)
 
     def window(subs: list[_Subscriber]) -> dict[str, Any]:
         st0 = status() or {}
@@ -170,12 +139,8 @@ def campaign(head: Path | None, seconds: float, healthy: int, size: str) -> dict
     threads: list[threading.Thread] = []
     stalled = None
     try:
-        deadline = time.monotonic() + 120
-        while status() is None:
-            if time.monotonic() > deadline or proc.poll() is not None:
-                raise RuntimeError("facerig serve did not start")
-            time.sleep(0.5)
-        sender = threading.Thread(target=_sender, args=(pull, stop), daemon=True)
+        wait_until_up(proc, osc)
+        sender = threading.Thread(target=latent_sender, args=(pull, stop), daemon=True)
         sender.start()
         threads.append(sender)
         first = _Subscriber(pub, stop)

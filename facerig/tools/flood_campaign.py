@@ -31,12 +31,6 @@ from pathlib import Path
 from typing import Any
 
 
-def _free_port() -> int:
-    from facerig.runtime.netutil import free_port
-
-    return free_port()
-
-
 def _flood(osc_port: int, pull: str, n_osc: int, osc_rate: float, n_zmq: int, zmq_rate: float,
            out: Any) -> None:
     """The sender process: both floods at once, paced in batches; puts its own counts on ``out``."""
@@ -138,8 +132,10 @@ def campaign(head: Path | None, n_osc: int, osc_rate: float, n_zmq: int, zmq_rat
              quiet_s: float) -> dict[str, Any]:
     from facerig.errors import FacerigError
     from facerig.tools.send import send
+    from facerig.tools.serving import free_port, wait_until_up
+    from facerig.tools.serving import status as server_status
 
-    osc_port, pub, pull = _free_port(), f"tcp://127.0.0.1:{_free_port()}", f"tcp://127.0.0.1:{_free_port()}"
+    osc_port, pub, pull = free_port(), f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "facerig", "serve", "--osc", f"127.0.0.1:{osc_port}", "--zmq-out", pub,
            "--zmq-in", "none", "--zmq-pull", pull, "--web", "none", "--vmc", "none", "--midi", "none",
            "--show", "none"]
@@ -151,16 +147,14 @@ def campaign(head: Path | None, n_osc: int, osc_rate: float, n_zmq: int, zmq_rat
     to = f"127.0.0.1:{osc_port}"
 
     def status() -> dict[str, Any] | None:
-        try:
-            reply = send("/facerig/status", [], to=to, timeout=2.0)
-        except (OSError, FacerigError):
-            return None
-        return json.loads(reply[1][0]) if reply else None
+        return server_status(osc_port)
 
     pings: list[tuple[float, float | None]] = []
 
+    stop_pings = threading.Event()
+
     def pinger() -> None:
-        while not stop.wait(0.5):
+        while not stop_pings.wait(0.5):
             t0 = time.monotonic()
             try:
                 ok = send("/facerig/ping", [], to=to, timeout=1.0) is not None
@@ -169,11 +163,7 @@ def campaign(head: Path | None, n_osc: int, osc_rate: float, n_zmq: int, zmq_rat
             pings.append((t0, (time.monotonic() - t0) * 1e3 if ok else None))
 
     try:
-        deadline = time.monotonic() + 120
-        while status() is None:
-            if time.monotonic() > deadline or proc.poll() is not None:
-                raise RuntimeError("facerig serve did not start")
-            time.sleep(0.5)
+        wait_until_up(proc, osc_port)
         frames.start()
         time.sleep(5.0)  # grids, warm-up
         st_before = status() or {}
@@ -191,9 +181,13 @@ def campaign(head: Path | None, n_osc: int, osc_rate: float, n_zmq: int, zmq_rat
         t_end = time.monotonic()
         time.sleep(quiet_s)
         t_after = time.monotonic()
+        stop_pings.set()
+        pt.join(5)  # every ping recorded before the last status: the counts below add up exactly
+        time.sleep(0.5)  # the status is refreshed 10 times a second: it then counts every ping, not itself
         st_after = status() or {}
     finally:
         stop.set()
+        stop_pings.set()
         proc.terminate()
         try:
             proc.wait(30)
@@ -215,7 +209,9 @@ def campaign(head: Path | None, n_osc: int, osc_rate: float, n_zmq: int, zmq_rat
         "pings_during": len(during), "pings_answered": len(answered),
         "ping_ms_p50": round(statistics.median(answered), 1) if answered else None,
         "ping_ms_max": round(max(answered), 1) if answered else None,
-        # received includes the pings and the status request made during the run
+        # received (a difference of two status snapshots, each refreshed 10 times a second and so without
+        # its own request) includes the pings and the first status request: flood + those = received + drops
+        "osc_other_requests": len(pings) + 1, "osc_received_total": received,
         "osc_received": received - len(pings) - 1,
         "osc_kernel_dropped_by_count": max(0, sent["osc"] - (received - len(pings) - 1)),
         "osc_kernel_dropped_reported": o1.get("kernel_dropped", 0) - o0.get("kernel_dropped", 0),

@@ -29,40 +29,13 @@ from pathlib import Path
 from typing import Any
 
 
-def _free_port() -> int:
-    from facerig.runtime.netutil import free_port
-
-    return free_port()
-
-
-def _sender(endpoint: str, stop: threading.Event) -> None:
-    import math
-
-    import zmq
-
-    from facerig.wire import control
-
-    sock = zmq.Context.instance().socket(zmq.PUSH)
-    sock.setsockopt(zmq.SNDHWM, 100)
-    sock.setsockopt(zmq.LINGER, 0)
-    sock.connect(endpoint)
-    t0 = time.monotonic()
-    while not stop.wait(0.005):
-        t = time.monotonic() - t0
-        try:
-            sock.send(control.encode_control({"eyes": [2 * math.sin(t), 0.0], "mouth": [0.0, 2 * math.cos(t)]}),
-                      zmq.NOBLOCK)
-        except zmq.Again:
-            pass
-    sock.close(0)
-
-
 def one_kill(show: Path, head: Path | None, name: str, wait_s: float) -> dict[str, Any]:
-    from facerig.errors import FacerigError
     from facerig.tools.send import send
+    from facerig.tools.serving import free_port, latent_sender, wait_until_up
+    from facerig.tools.serving import status as server_status
     from facerig.wire.track import read_track
 
-    osc, pull = _free_port(), f"tcp://127.0.0.1:{_free_port()}"
+    osc, pull = free_port(), f"tcp://127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "facerig", "serve", "--osc", f"127.0.0.1:{osc}", "--zmq-out", "none", "--zmq-in",
            "none", "--zmq-pull", pull, "--web", "none", "--vmc", "none", "--midi", "none", "--show", str(show),
            "--size", "128x128"]
@@ -70,23 +43,15 @@ def one_kill(show: Path, head: Path | None, name: str, wait_s: float) -> dict[st
         cmd += ["--head", str(head)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     stop = threading.Event()
-    sender = threading.Thread(target=_sender, args=(pull, stop), daemon=True)
+    sender = threading.Thread(target=latent_sender, args=(pull, stop, 0.005, 2.0), daemon=True)
     to = f"127.0.0.1:{osc}"
 
     def status() -> dict[str, Any] | None:
-        try:
-            reply = send("/facerig/status", [], to=to, timeout=1.0)
-        except (OSError, FacerigError):
-            return None
-        return json.loads(reply[1][0]) if reply else None
+        return server_status(osc, timeout=1.0)
 
     written = None
     try:
-        deadline = time.monotonic() + 120
-        while status() is None:
-            if time.monotonic() > deadline or proc.poll() is not None:
-                raise RuntimeError("facerig serve did not start")
-            time.sleep(0.2)
+        wait_until_up(proc, osc)
         sender.start()
         send("/facerig/record/start", [name], to=to, timeout=1.0)
         end = time.monotonic() + wait_s
