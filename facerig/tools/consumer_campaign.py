@@ -41,15 +41,9 @@ class _Subscriber(threading.Thread):
         self.counting = threading.Event()
 
     def run(self) -> None:
-        import zmq
+        from facerig.tools.serving import frame_socket
 
-        from facerig.wire import stream
-
-        sock = zmq.Context.instance().socket(zmq.SUB)
-        sock.setsockopt(zmq.SUBSCRIBE, stream.FRAME)
-        sock.setsockopt(zmq.RCVHWM, 4)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.connect(self.endpoint)
+        sock = frame_socket(self.endpoint)
         last = None
         try:
             while not self.stop.is_set():

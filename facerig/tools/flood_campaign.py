@@ -108,15 +108,9 @@ class _Frames(threading.Thread):
         self.endpoint, self.stop, self.times = endpoint, stop, []
 
     def run(self) -> None:
-        import zmq
+        from facerig.tools.serving import frame_socket
 
-        from facerig.wire import stream
-
-        sock = zmq.Context.instance().socket(zmq.SUB)
-        sock.setsockopt(zmq.SUBSCRIBE, stream.FRAME)
-        sock.setsockopt(zmq.RCVHWM, 4)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.connect(self.endpoint)
+        sock = frame_socket(self.endpoint)
         while not self.stop.is_set():
             if sock.poll(100):
                 sock.recv_multipart(copy=False)

@@ -12,7 +12,21 @@ from typing import Any
 
 from facerig.runtime.netutil import free_port
 
-__all__ = ["free_port", "latent_sender", "status", "wait_until_up"]
+__all__ = ["frame_socket", "free_port", "latent_sender", "status", "wait_until_up"]
+
+
+def frame_socket(endpoint: str, rcvhwm: int = 4) -> Any:
+    """A ZeroMQ SUB socket on a server's frame stream (the ``frame`` topic), connected, not lingering."""
+    import zmq
+
+    from facerig.wire import stream
+
+    sock = zmq.Context.instance().socket(zmq.SUB)
+    sock.setsockopt(zmq.SUBSCRIBE, stream.FRAME)
+    sock.setsockopt(zmq.RCVHWM, rcvhwm)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(endpoint)
+    return sock
 
 
 def latent_sender(endpoint: str, stop: threading.Event, period_s: float = 0.005, amplitude: float = 3.0) -> None:
