@@ -462,3 +462,69 @@ def test_midi_learn_from_the_page(tmp_path, rig):
     rig.learn.request("mouth", 0, timeout_s=0.0)
     midi.learn_tick()
     assert rig.learn.state()["state"] == "failed"  # nothing moved in time
+
+
+# -- properties (issue 15 part 5): random paths, queries, bodies and WebSocket messages never give a 5xx,
+# never break the server, and never put a value outside the bounds into the control state --------------
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+FUZZ = settings(max_examples=80, deadline=None, derandomize=True, database=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+_chars = st.characters(blacklist_categories=("Cs",))
+_paths = st.one_of(
+    st.sampled_from(["/", "/status", "/api/regions", "/api/manifold/mouth", "/api/manifold/nose", "/api/control",
+                     "/static/app.js", "/static/../../etc/passwd", "/static/%2e%2e%2fetc", "/ws", "/favicon.ico"]),
+    st.builds(lambda s: "/" + s, st.text(st.characters(min_codepoint=33, max_codepoint=126), max_size=30)))
+
+
+@pytest.fixture(scope="module")
+def fuzz_rig():
+    r = Rig()
+    yield r
+    r.close()
+
+
+async def _request(base: str, method: str, path: str, body: bytes, ctype: str) -> int:
+    async with aiohttp.ClientSession() as s:
+        async with s.request(method, base + path, data=body, headers={"Content-Type": ctype},
+                             allow_redirects=False) as res:
+            await res.read()
+            return res.status
+
+
+@FUZZ
+@given(st.sampled_from(["GET", "POST", "PUT", "DELETE", "HEAD"]), _paths, st.binary(max_size=300),
+       st.sampled_from(["application/json", "text/plain", "application/x-www-form-urlencoded", ""]))
+def test_http_requests_never_give_a_server_error(fuzz_rig, method, path, body, ctype):
+    rig = fuzz_rig
+    try:
+        status = asyncio.run(asyncio.wait_for(_request(rig.base, method, path, body, ctype), HANG_GUARD_S))
+    except aiohttp.InvalidURL:
+        return  # the client refused to send it
+    assert status < 500, (method, path, status)
+
+
+async def _ws(base: str, messages: list[str | bytes]) -> None:
+    async with aiohttp.ClientSession() as s, s.ws_connect(base + "/ws") as ws:
+        for m in messages:
+            if isinstance(m, bytes):
+                await ws.send_bytes(m)
+            else:
+                await ws.send_str(m)
+        await ws.close()
+
+
+@FUZZ
+@given(st.lists(st.one_of(st.text(_chars, max_size=120), st.binary(max_size=120),
+                          st.sampled_from(['{"type": "set", "region": "mouth", "axes": [0, 1], "values": [1, 2]}',
+                                           '{"type": "set", "region": "mouth", "values": ["x", null]}',
+                                           '{"type": "preset", "name": "nope"}', '{"type": 5}', "[]", "null"])),
+                max_size=6))
+def test_websocket_messages_never_break_the_page_server(fuzz_rig, messages):
+    rig = fuzz_rig
+    asyncio.run(asyncio.wait_for(_ws(rig.base, messages), HANG_GUARD_S))
+    status = asyncio.run(asyncio.wait_for(_request(rig.base, "GET", "/status", b"", ""), HANG_GUARD_S))
+    assert status == 200
+    for v in rig.state.snapshot().targets["mouth"]:
+        assert -4.0 <= v <= 4.0
