@@ -495,10 +495,9 @@ def run_worker(source: str, head_dir: str, settings: dict[str, Any], loop: bool,
     counters = {"results_dropped": 0, "processed": 0, "no_face": 0}
     try:
         options = LiveOptions(**settings)
-        options.validate()
+        pipeline = LivePipeline(head_dir, options)  # validates the options
         if options.nice and hasattr(os, "nice"):
             os.nice(options.nice)
-        pipeline = LivePipeline(head_dir, options)
     except Exception as exc:  # noqa: BLE001 - the parent logs it and keeps the show going
         _put_newest(results, ("error", f"{type(exc).__name__}: {exc}"))
         return

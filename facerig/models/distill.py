@@ -13,6 +13,7 @@ RMSE in latent units, the same relative to the axis's spread, and the correlatio
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -150,7 +151,7 @@ def distill_region(dataset: str | Path, head: Any, model: Any, region: str, stri
            "val": _stats(pred_va, z_va, z_std), "train": _stats(pred_tr, z_tr, z_std),
            "teacher_s": round(teach_s, 1), "seconds": round(time.perf_counter() - start, 1),
            "final_loss": round(float(np.mean(losses[-50:])), 5)}
-    enc.cfg = LiveEncoderConfig(**{**enc.cfg.__dict__, "fit": fit})
+    enc.cfg = dataclasses.replace(enc.cfg, fit=fit)
     return enc
 
 

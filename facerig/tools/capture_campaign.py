@@ -59,6 +59,7 @@ def speed_run(head: Path | None, clip: Path | None, mode: str | None, seconds: f
     import zmq
 
     from facerig.tools.send import send
+    from facerig.tools.serving import stop_server
     from facerig.wire import stream
 
     osc, pub = _free_port(), f"tcp://127.0.0.1:{_free_port()}"
@@ -116,11 +117,7 @@ def speed_run(head: Path | None, clip: Path | None, mode: str | None, seconds: f
         st = status() or {}
     finally:
         sub.close(0)
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
     fps = (len(received) - 1) / max(received[-1] - received[0], 1e-9) if len(received) > 1 else 0.0
     out: dict[str, Any] = {"mode": mode or "off", "render_fps": round(fps, 2), "frames": len(received),
                            "late_frames": st.get("late_frames"), "load_before": [round(x, 2) for x in load_before],

@@ -102,7 +102,7 @@ def _flapper(endpoint: str, stop: threading.Event, counts: dict[str, int]) -> No
 
 
 def campaign(head: Path | None, seconds: float, healthy: int, size: str) -> dict[str, Any]:
-    from facerig.tools.serving import free_port, latent_sender, wait_until_up
+    from facerig.tools.serving import free_port, latent_sender, stop_server, wait_until_up
     from facerig.tools.serving import status as server_status
 
     osc, pub, pull = free_port(), f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
@@ -160,11 +160,7 @@ def campaign(head: Path | None, seconds: float, healthy: int, size: str) -> dict
             t.join(5)
         if stalled is not None:
             stalled.close(0)
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
     return {"seconds": seconds, "size": size, "healthy": healthy, "baseline": baseline, "loaded": loaded,
             "render_ratio": round(loaded["render_fps"] / max(baseline["render_fps"], 1e-9), 3),
             "healthy_fps_min": min(s["fps"] for s in loaded["subscribers"]),

@@ -126,7 +126,7 @@ def campaign(head: Path | None, n_osc: int, osc_rate: float, n_zmq: int, zmq_rat
              quiet_s: float) -> dict[str, Any]:
     from facerig.errors import FacerigError
     from facerig.tools.send import send
-    from facerig.tools.serving import free_port, wait_until_up
+    from facerig.tools.serving import free_port, stop_server, wait_until_up
     from facerig.tools.serving import status as server_status
 
     osc_port, pub, pull = free_port(), f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
@@ -182,11 +182,7 @@ def campaign(head: Path | None, n_osc: int, osc_rate: float, n_zmq: int, zmq_rat
     finally:
         stop.set()
         stop_pings.set()
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
 
     def src(st: dict[str, Any], name: str) -> dict[str, Any]:
         return (st.get("sources") or {}).get(name) or {}

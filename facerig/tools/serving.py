@@ -12,7 +12,7 @@ from typing import Any
 
 from facerig.runtime.netutil import free_port
 
-__all__ = ["frame_socket", "free_port", "latent_sender", "status", "wait_until_up"]
+__all__ = ["frame_socket", "free_port", "latent_sender", "status", "stop_server", "wait_until_up"]
 
 
 def frame_socket(endpoint: str, rcvhwm: int = 4) -> Any:
@@ -75,3 +75,12 @@ def wait_until_up(proc: subprocess.Popen, osc_port: int, timeout_s: float = 120.
         if time.monotonic() > deadline or proc.poll() is not None:
             raise RuntimeError("facerig serve did not start")
         time.sleep(0.3)
+
+
+def stop_server(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """SIGTERM, then SIGKILL if the server has not exited within ``timeout_s``."""
+    proc.terminate()
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()

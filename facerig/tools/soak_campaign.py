@@ -119,7 +119,7 @@ def _web(port: int, stop: threading.Event) -> None:
 
 
 def campaign(minutes: float, head: Path | None, sample_s: float, workdir: Path) -> dict[str, Any]:
-    from facerig.tools.serving import frame_socket, free_port, latent_sender, wait_until_up
+    from facerig.tools.serving import frame_socket, free_port, latent_sender, stop_server, wait_until_up
     from facerig.tools.serving import status as server_status
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -177,11 +177,7 @@ def campaign(minutes: float, head: Path | None, sample_s: float, workdir: Path) 
         stop.set()
         for t in threads:
             t.join(5)
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
         for s in rx.values():
             s.close()
     first = next((x for x in samples if x["t_s"] >= 60), samples[0] if samples else None)
