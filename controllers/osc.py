@@ -29,9 +29,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from facerig import ControlEvent, Controller, ControllerContext
+from facerig import ControlEvent, Controller, ControllerContext, FacerigError
 from facerig.control.mixer import check_source_name
-from facerig.control.source import ShowError
+from facerig.control.source import RESTART_MAX_S, RESTART_MIN_S, ShowError
 from facerig.control.state import HEAD
 from facerig.wire import control as wire_control
 from facerig.wire import osc as wire
@@ -295,7 +295,7 @@ def _json_default(value: Any) -> Any:
 
 
 # -- transport -----------------------------------------------------------------------------------------
-def _networks(values: Any) -> tuple[Any, ...]:
+def networks(values: Any) -> tuple[Any, ...]:
     """The ``allow`` option: addresses or networks ("10.0.0.7", "192.168.1.0/24"); ValueError otherwise."""
     import ipaddress
 
@@ -304,10 +304,11 @@ def _networks(values: Any) -> tuple[Any, ...]:
     return tuple(ipaddress.ip_network(str(v), strict=False) for v in values)
 
 
-def _allowed(networks: tuple[Any, ...], host: str) -> bool:
+def allowed(nets: tuple[Any, ...], host: str) -> bool:
+    """Whether ``host`` is inside one of ``nets`` (every host when there are none)."""
     import ipaddress
 
-    if not networks:
+    if not nets:
         return True
     try:
         addr = ipaddress.ip_address(host.split("%")[0])
@@ -315,7 +316,7 @@ def _allowed(networks: tuple[Any, ...], host: str) -> bool:
         return False
     if addr.version == 6 and addr.ipv4_mapped is not None:
         addr = addr.ipv4_mapped
-    return any(addr.version == n.version and addr in n for n in networks)
+    return any(addr.version == n.version and addr in n for n in nets)
 
 
 def _is_loopback(host: str) -> bool:
@@ -327,6 +328,23 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+def limit_reply(reply: bytes, request_bytes: int, host: str, factor: int) -> bytes | None:
+    """A UDP reply to a sender beyond loopback is at most ``factor`` times its request's size (a few-byte
+    ``/facerig/status`` would otherwise ask for kilobytes sent to whatever address the datagram claims: an
+    amplifier).  A larger one is replaced by a short one at the same address, whose JSON says to ask over
+    TCP (SPEC §5 keeps the address space: ``/facerig/status s`` with ``{"error": ...}``), or None when even
+    that is too large.  Returns ``reply`` itself when it may go as it is."""
+    limit = factor * max(request_bytes, 1)
+    if len(reply) <= limit or _is_loopback(host):
+        return reply
+    try:
+        address = wire.decode_packet(reply)[0].address
+    except (wire.OSCDecodeError, IndexError):
+        return None
+    note = wire.encode_message(address, [json.dumps({"error": "reply too large for UDP beyond loopback: ask over TCP"})])
+    return note if len(note) <= limit else None
+
+
 class OSCController(Controller):
     """OSC over UDP and TCP on one port; see the module docstring for bundles and time tags.
 
@@ -335,7 +353,11 @@ class OSCController(Controller):
     ``max_connections`` (16), ``max_packet`` (65536 bytes), ``rcvbuf`` (4 MiB), ``tcp_idle_s`` (120: a TCP
     client that sends nothing this long is closed, ``tcp_idle_closed``; 0 never), ``udp_reply_factor`` (8:
     a UDP reply to a sender beyond loopback is at most this many times its request, ``reply_too_large``),
-    ``allow`` (addresses or networks; a datagram or connection from elsewhere is dropped as ``not_allowed``).
+    ``allow`` (addresses or networks; a datagram or connection from elsewhere is dropped as ``not_allowed``),
+    ``receive`` ("process": UDP is read in a receive process of its own, :mod:`controllers.osc_receive`,
+    restarted with backoff if it dies, ``process_restarts``; "thread": on a thread of the server, as TCP is),
+    ``batch_ms`` (5: the receive process hands the server its merged values at most this often), ``nice``
+    (5: the receive process's niceness, so that the render goes first when the cores are short).
     """
 
     name: ClassVar[str] = "osc"
@@ -355,7 +377,17 @@ class OSCController(Controller):
         self.rcvbuf = int(opts.get("rcvbuf", 4 << 20))
         self.tcp_idle_s = float(opts.get("tcp_idle_s", 120.0))  # a TCP client silent this long is closed (0: never)
         self.udp_reply_factor = int(opts.get("udp_reply_factor", 8))  # non-loopback: reply <= factor x request
-        self.allow = _networks(opts.get("allow") or ())  # () = every sender that can reach the port
+        self.allow = networks(opts.get("allow") or ())  # () = every sender that can reach the port
+        self.allow_text = tuple(str(n) for n in self.allow)
+        self.receive = str(opts.get("receive", "process"))
+        self.batch_s = float(opts.get("batch_ms", 5.0)) / 1e3
+        self.nice = int(opts.get("nice", 5))
+        if not 0 <= self.nice <= 19:
+            raise ValueError(f"nice: {self.nice}; must be 0 to 19")
+        if self.receive not in ("process", "thread"):
+            raise ValueError(f"receive: {self.receive!r}; must be 'process' or 'thread'")
+        if not 0 <= self.batch_s <= 0.1:
+            raise ValueError(f"batch_ms: {self.batch_s * 1e3:g}; must be 0 to 100")
         if not (self.tcp_idle_s >= 0 and math.isfinite(self.tcp_idle_s)):
             raise ValueError(f"tcp_idle_s: {self.tcp_idle_s}; must be a finite number of seconds >= 0")
         if not 1 <= self.udp_reply_factor <= 1000:
@@ -372,6 +404,7 @@ class OSCController(Controller):
         self._tcp: socket.socket | None = None
         self._conns: dict[socket.socket, threading.Thread] = {}
         self._conns_lock = threading.Lock()
+        self._receiver: Any = None  # facerig.control.receive.ReceiveProcess (receive = "process")
 
     @property
     def address(self) -> tuple[str, int]:
@@ -467,12 +500,52 @@ class OSCController(Controller):
             self._tcp = tcp
             break
         self._udp = udp
-        log.info("osc: listening on %s:%d (UDP%s)", host, bound[1], " and TCP" if self._tcp else "")
+        if self.receive == "process":
+            try:
+                self._start_receiver()
+            except FacerigError:
+                self._close()
+                raise
+        log.info("osc: listening on %s:%d (UDP%s%s)", host, bound[1], " in a receive process" if self._receiver else "",
+                 " and TCP" if self._tcp else "")
+
+    # -- the receive process (receive = "process") --------------------------------------------------------
+    def _start_receiver(self) -> None:
+        from facerig.control.receive import ReceiveProcess
+
+        from .osc_receive import ReceiveSettings, run
+
+        settings = ReceiveSettings(
+            region_dims=dict(self.context.target.region_dims), max_packet=self.max_packet, allow=self.allow_text,
+            bundle_timetags=self.bundle_timetags, udp_reply_factor=self.udp_reply_factor, batch_s=self.batch_s,
+            nice=self.nice, kernel_drops=self._kernel_drops is not None)
+        self._receiver = ReceiveProcess("osc", run, (self._udp, settings))
+        self._receiver.start()
+
+    def apply_batch(self, batch: Any) -> None:
+        """One batch of the receive process (:class:`facerig.control.receive.Batch`): its counts, its merged
+        values as one control event per segment, its forwarded packets through :meth:`handle_packet`."""
+        for what, n in batch.counts.items():
+            self.count(what, n)
+        for reason, n in batch.bad.items():
+            self.count_bad(reason, batch.details.get(reason, ""), n)
+        if batch.kernel_dropped is not None:
+            self._kernel_drops = batch.kernel_dropped
+        sock = self._udp
+        for item in batch.items:
+            if item[0] == "axes":
+                self.emit(ControlEvent(self.source, item[1], received=item[2]))
+            else:
+                _, data, (peer, size) = item
+                self.handle_packet(data, lambda b, peer=tuple(peer), n=size: self._udp_reply(sock, peer, n, b))
 
     def _extra_threads(self) -> list[Callable[[], None]]:
         return [self._accept_loop] if self._tcp is not None else []
 
     def _run(self) -> None:
+        if self._receiver is not None:
+            self._receiver.run(self.stopping, self.apply_batch, self.count, POLL_S, RESTART_MIN_S, RESTART_MAX_S)
+            return
         sock = self._udp
         assert sock is not None
         while not self.stopping.is_set():
@@ -487,7 +560,7 @@ class OSCController(Controller):
                 continue
             if self.stopping.is_set():
                 return
-            if not _allowed(self.allow, peer[0]):
+            if not allowed(self.allow, peer[0]):
                 self.count("received")
                 self.count_bad("not_allowed", f"a datagram from {peer[0]}, not in allow")
                 continue
@@ -495,23 +568,12 @@ class OSCController(Controller):
             self.handle_packet(data, lambda b, peer=peer, n=size: self._udp_reply(sock, peer, n, b))
 
     def _udp_reply(self, sock: Any, peer: Any, request_bytes: int, reply: bytes) -> None:
-        """Send a UDP reply; to a sender beyond loopback only one of at most ``udp_reply_factor`` times
-        its request's size (a few-byte ``/facerig/status`` would otherwise ask for kilobytes sent to
-        whatever address the datagram claims: an amplifier).  A larger one is counted and replaced by a
-        short one at the same address, whose JSON says to ask over TCP (SPEC §5 keeps the address space:
-        ``/facerig/status s`` with ``{"error": ...}``)."""
-        limit = self.udp_reply_factor * max(request_bytes, 1)
-        if len(reply) > limit and not _is_loopback(peer[0]):
+        """Send a UDP reply, no larger than :func:`limit_reply` allows."""
+        limited = limit_reply(reply, request_bytes, peer[0], self.udp_reply_factor)
+        if limited is not reply:
             self.count("reply_too_large")
-            try:
-                address = wire.decode_packet(reply)[0].address
-            except (wire.OSCDecodeError, IndexError):
-                return
-            note = json.dumps({"error": "reply too large for UDP beyond loopback: ask over TCP"})
-            reply = wire.encode_message(address, [note])
-            if len(reply) > limit:
-                return
-        sock.sendto(reply, peer)
+        if limited is not None:
+            sock.sendto(limited, peer)
 
     def _accept_loop(self) -> None:
         lsock = self._tcp
@@ -530,7 +592,7 @@ class OSCController(Controller):
             if self.stopping.is_set():
                 conn.close()
                 return
-            if not _allowed(self.allow, peer[0]):
+            if not allowed(self.allow, peer[0]):
                 conn.close()
                 self.count_bad("not_allowed", f"a TCP connection from {peer[0]}, not in allow")
                 continue
@@ -595,7 +657,7 @@ class OSCController(Controller):
         # An empty datagram and a connection to ourselves end the blocking recvfrom and accept at once;
         # where they cannot be sent, the sockets' timeouts end the loops soon anyway.
         for sock, kind in ((self._udp, socket.SOCK_DGRAM), (self._tcp, socket.SOCK_STREAM)):
-            if sock is None:
+            if sock is None or (kind == socket.SOCK_DGRAM and self.receive == "process"):
                 continue
             host, port = sock.getsockname()[:2]
             loopback = {"0.0.0.0": "127.0.0.1", "::": "::1"}.get(host, host)
@@ -621,6 +683,8 @@ class OSCController(Controller):
             threads = list(self._conns.values())
         for t in threads:
             t.join(POLL_S * 2)
+        if self._receiver is not None:
+            self._receiver.stop()
         for sock in (self._udp, self._tcp):
             if sock is not None:
                 sock.close()

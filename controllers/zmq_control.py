@@ -3,6 +3,11 @@
 One JSON object or msgpack map per single-part message; the format and its validation live in
 :mod:`facerig.wire.control`.  A message is applied whole or dropped whole (counted by reason).  pyzmq is
 imported inside methods so plugin discovery can import this module without it.
+
+Options: ``max_message`` (bytes), ``receive`` ("process", the default: the socket is bound and read in a
+receive process of its own, :mod:`controllers.zmq_receive`, which hands the server merged values; "thread":
+on a thread of the server), ``batch_ms`` (5: how often at most the process hands over) and ``nice`` (5: the
+process's niceness, so that the render goes first when the cores are short).
 """
 
 from __future__ import annotations
@@ -12,7 +17,10 @@ from collections.abc import Mapping
 from typing import Any, ClassVar
 
 from facerig import ControlEvent, Controller, ControllerContext, FacerigError
+from facerig.control.source import RESTART_MAX_S, RESTART_MIN_S
 from facerig.wire import control as wire
+
+from .zmq_receive import ReceiveSettings, bind
 
 log = logging.getLogger(__name__)
 
@@ -30,9 +38,19 @@ class _ZMQControlController(Controller):
                  options: Mapping[str, Any] | None = None) -> None:
         super().__init__(endpoint or self.default_endpoint, context, options)
         self.max_message = int(self.options.get("max_message", wire.MAX_MESSAGE))
+        self.receive = str(self.options.get("receive", "process"))
+        self.batch_s = float(self.options.get("batch_ms", 5.0)) / 1e3
+        self.nice = int(self.options.get("nice", 5))
+        if not 0 <= self.nice <= 19:
+            raise ValueError(f"nice: {self.nice}; must be 0 to 19")
+        if self.receive not in ("process", "thread"):
+            raise ValueError(f"receive: {self.receive!r}; must be 'process' or 'thread'")
+        if not 0 <= self.batch_s <= 0.1:
+            raise ValueError(f"batch_ms: {self.batch_s * 1e3:g}; must be 0 to 100")
         self._zctx: Any = None
         self._sock: Any = None
         self._bound = ""
+        self._receiver: Any = None  # facerig.control.receive.ReceiveProcess (receive = "process")
 
     @property
     def address(self) -> str:
@@ -41,35 +59,52 @@ class _ZMQControlController(Controller):
             raise RuntimeError(f"{self.name} controller is not started")
         return self._bound
 
-    def _setup(self, sock: Any) -> None:
-        """Socket options before bind (e.g. the SUB subscription)."""
+    def _settings(self) -> ReceiveSettings:
+        return ReceiveSettings(self.name, self.flag, self.socket_type, dict(self.context.target.region_dims),
+                               self.max_message, self.batch_s, self.nice)
 
     def _open(self) -> None:
         import zmq
 
         _check_tcp_port(self.endpoint, self.name, self.flag)
-        self._zctx = zmq.Context()
-        sock = self._zctx.socket(getattr(zmq, self.socket_type))
-        try:
-            sock.setsockopt(zmq.LINGER, 0)
-            # libzmq drops peers that send more than this, before we ever see the bytes.
-            sock.setsockopt(zmq.MAXMSGSIZE, self.max_message)
-            self._setup(sock)
-            sock.bind(self.endpoint)
-        except zmq.ZMQError as e:
-            sock.close(linger=0)
-            self._zctx.term()
-            self._zctx = None
-            raise FacerigError(f"{self.name}: cannot bind {self.endpoint!r}: {e.strerror}; choose another "
-                               f"endpoint with {self.flag} ENDPOINT (or {self.flag} none)") from None
-        self._sock = sock
-        last = sock.getsockopt(zmq.LAST_ENDPOINT)
-        self._bound = last.decode() if isinstance(last, bytes) else str(last)
-        log.info("%s: bound %s", self.name, self._bound)
+        settings = self._settings()
+        if self.receive == "process":
+            from facerig.control.receive import ReceiveProcess
+
+            from .zmq_receive import run
+
+            self._receiver = ReceiveProcess(self.name, run, (settings, self.endpoint))
+            self._bound = self._receiver.start()["bound"]
+            self._receiver.args = (settings, self._bound)  # a restart binds the same port
+        else:
+            self._zctx = zmq.Context()
+            try:
+                self._sock, self._bound = bind(self._zctx, settings, self.endpoint)
+            except FacerigError:
+                self._zctx.term()
+                self._zctx = None
+                raise
+        log.info("%s: bound %s%s", self.name, self._bound, " (a receive process)" if self._receiver else "")
+
+    def apply_batch(self, batch: Any) -> None:
+        """One batch of the receive process (:class:`facerig.control.receive.Batch`)."""
+        for what, n in batch.counts.items():
+            self.count(what, n)
+        for reason, n in batch.bad.items():
+            self.count_bad(reason, batch.details.get(reason, ""), n)
+        for item in batch.items:
+            if item[0] == "axes":
+                _, axes, received, seq, t = item
+                self.emit(ControlEvent(self.name, axes, seq=seq, t=t, received=received))
+            else:
+                self.handle_message([item[1]])
 
     def _run(self) -> None:
         import zmq
 
+        if self._receiver is not None:
+            self._receiver.run(self.stopping, self.apply_batch, self.count, POLL_MS / 1e3, RESTART_MIN_S, RESTART_MAX_S)
+            return
         sock = self._sock
         while not self.stopping.is_set():
             if not sock.poll(POLL_MS, zmq.POLLIN):
@@ -103,6 +138,8 @@ class _ZMQControlController(Controller):
             self.emit(ControlEvent(self.name, msg.axes, seq=msg.seq, t=msg.t))
 
     def _close(self) -> None:
+        if self._receiver is not None:
+            self._receiver.stop()
         if self._sock is not None:
             self._sock.close(linger=0)
             self._sock = None
@@ -127,12 +164,7 @@ class ZMQSubController(_ZMQControlController):
     name: ClassVar[str] = "zmq_sub"
     flag: ClassVar[str] = "--zmq-in"
     default_endpoint: ClassVar[str] = "tcp://127.0.0.1:5557"
-    socket_type: ClassVar[str] = "SUB"
-
-    def _setup(self, sock: Any) -> None:
-        import zmq
-
-        sock.setsockopt(zmq.SUBSCRIBE, b"")
+    socket_type: ClassVar[str] = "SUB"  # subscribed to everything (zmq_receive.bind)
 
 
 class ZMQPullController(_ZMQControlController):

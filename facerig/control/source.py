@@ -196,10 +196,10 @@ class Controller(ABC):
         with self._lock:
             self._counts[what] += n
 
-    def count_bad(self, reason: str, detail: str = "") -> None:
+    def count_bad(self, reason: str, detail: str = "", n: int = 1) -> None:
         with self._lock:
-            self._bad[reason] += 1
-            first = self._bad[reason] == 1
+            first = self._bad[reason] == 0
+            self._bad[reason] += n
         if first:
             log.warning("%s: dropped bad input (%s)%s; further ones are only counted", self.name, reason,
                         f": {detail}" if detail else "")
@@ -259,10 +259,16 @@ class Controller(ABC):
         if self._kernel_drops is None:
             return sock.recvfrom(size)
         data, ancillary, _flags, peer = sock.recvmsg(size, _CMSG_SPACE)
-        for level, kind, payload in ancillary:
-            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(payload) >= 4:
-                self._kernel_drops = struct.unpack("=I", payload[:4])[0]
+        self._kernel_drops = read_overflow(ancillary, self._kernel_drops)
         return data, peer
+
+
+def read_overflow(ancillary: list[tuple[int, int, bytes]], current: int | None) -> int | None:
+    """The kernel's drop count from ``recvmsg``'s ancillary data (``SO_RXQ_OVFL``), else ``current``."""
+    for level, kind, payload in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(payload) >= 4:
+            return int(struct.unpack("=I", payload[:4])[0])
+    return current
 
 
 def parse_host_port(value: str, what: str) -> tuple[str, int]:

@@ -607,7 +607,7 @@ def test_an_allow_list_drops_other_senders_and_counts_them():
 @pytest.mark.skipif(__import__("facerig.control.source", fromlist=["x"]).SO_RXQ_OVFL is None,
                     reason="SO_RXQ_OVFL is Linux's")
 def test_datagrams_the_kernel_dropped_for_a_full_buffer_are_counted():
-    ctrl, _ = make(rcvbuf=4096)
+    ctrl, _ = make(rcvbuf=4096, receive="thread")  # this test reads the socket itself
     ctrl._open()
     try:
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -17,9 +17,9 @@ from waiting import returns, wait_for
 BOUNDS = {"eyes": [[-4, 4], [-4, 4]], "mouth": [[-4, 4], [-4, 4]]}
 
 
-def make(cls=ZMQPullController, endpoint="tcp://127.0.0.1:*"):
+def make(cls=ZMQPullController, endpoint="tcp://127.0.0.1:*", **options):
     state = ControlState(BOUNDS, SmoothingConfig(time_constant=0))
-    return cls(endpoint, ControllerContext(state)), state
+    return cls(endpoint, ControllerContext(state), options), state
 
 
 def stop_releases_everything(ctrl):
@@ -80,8 +80,11 @@ def test_bad_messages_are_dropped_whole_and_counted(parts, reason):
 
 
 # -- real sockets ---------------------------------------------------------------------------------------
-def test_pull_receives_json_and_msgpack():
-    ctrl, state = make(ZMQPullController)
+@pytest.mark.parametrize("receive", ["process", "thread"])
+def test_pull_receives_json_and_msgpack(receive):
+    """In a receive process (the default) messages that come together may be merged into one event: the
+    newest value per axis and the newest message's seq and t, as the mixer would have kept anyway."""
+    ctrl, state = make(ZMQPullController, receive=receive)
     ctrl.start()
     ctx = zmq.Context()
     push = ctx.socket(zmq.PUSH)
@@ -93,9 +96,9 @@ def test_pull_receives_json_and_msgpack():
         push.send_multipart([b"{}", b"{}"])
         push.send(b"not an object")
         push.send(msgpack.packb({"mouth": [-1.5, 7.0], "seq": 6, "t": 123.0}))
-        assert wait_for(lambda: state.snapshot().applied == 2)
+        assert wait_for(lambda: state.snapshot().targets == {"eyes": (1.0, 2.0), "mouth": (-1.5, 4.0)})
         snap = state.snapshot()
-        assert snap.targets == {"eyes": (1.0, 2.0), "mouth": (-1.5, 4.0)}
+        assert 1 <= snap.applied <= 2
         assert snap.control_seq == 6 and snap.control_t == 123.0
         assert wait_for(lambda: ctrl.stats()["received"] == 4)
         assert ctrl.stats()["bad_by_reason"] == {"multipart": 1, "malformed": 1}
@@ -145,3 +148,46 @@ def test_bad_endpoint_is_one_clear_error(endpoint):
 def test_default_endpoints():
     assert make(ZMQSubController, None)[0].endpoint == "tcp://127.0.0.1:5557"
     assert make(ZMQPullController, None)[0].endpoint == "tcp://127.0.0.1:5558"
+
+
+# -- the receive process (receive = "process", the default) ---------------------------------------------
+def test_the_receive_process_merges_values_and_forwards_smoothing():
+    from facerig.control.receive import Gatherer, decode_batch, encode_batch
+    from facerig_controllers.zmq_receive import take
+
+    g = Gatherer()
+    dims = {"eyes": 2, "mouth": 2}
+    take(g, [b'{"eyes": [1, 2], "seq": 1}'], dims, 65536, 10.0)
+    take(g, [b'{"eyes": [3], "seq": 2, "t": 9.5}'], dims, 65536, 11.0)
+    take(g, [b'{"smoothing": 0.2}'], dims, 65536, 12.0)
+    take(g, [b"{}", b"{}"], dims, 65536, 13.0)
+    take(g, [b'{"nose": [1]}'], dims, 65536, 14.0)
+    ctrl, state = make()
+    ctrl.apply_batch(decode_batch(encode_batch(g.batch())))
+    snap = state.snapshot()
+    assert snap.targets["eyes"] == (3.0, 2.0) and snap.control_seq == 2 and snap.control_t == 9.5
+    assert state.time_constant == 0.2
+    s = ctrl.stats()
+    assert s["received"] == 5 and s["coalesced"] == 1 and s["applied"] == 1
+    assert s["bad_by_reason"] == {"multipart": 1, "unknown_region": 1}
+
+
+def test_a_receive_process_that_dies_binds_its_port_again():
+    import os
+    import signal
+
+    ctrl, state = make(ZMQPullController)
+    ctrl.start()
+    ctx = zmq.Context()
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 0)
+    try:
+        os.kill(ctrl._receiver.pid, signal.SIGKILL)
+        assert wait_for(lambda: ctrl.stats().get("process_restarts") == 1)
+        push.connect(ctrl.address)  # the same endpoint as before
+        assert wait_for(lambda: state.snapshot().targets["mouth"] == (1.0, 0.0),
+                        action=lambda: push.send(b'{"mouth": [1]}'))
+    finally:
+        push.close()
+        ctx.term()
+        stop_releases_everything(ctrl)

@@ -6,6 +6,7 @@ suite); the coverage-guided campaign is a separate command (docs/reliability.md)
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -50,6 +51,44 @@ def test_osc_decode_returns_messages_or_its_own_error(data):
     except osc.OSCDecodeError:
         return
     assert all(m.address.startswith("/") for m in messages)
+
+
+def _numbers_only() -> st.SearchStrategy[bytes]:
+    """Messages whose arguments are all i, f or d (the decoder's fast path), often damaged."""
+    address = st.from_regex(r"/[a-z/]{0,20}", fullmatch=True)
+    tag = st.sampled_from("ifd")
+
+    def build(a: str, tags: list[str], values: list[float], cut: int, flips: list[tuple[int, int]]) -> bytes:
+        head = osc.encode_message(a, [])[:-4]  # the address, padded
+        tag_bytes = ("," + "".join(tags)).encode()
+        body = b"".join(struct.pack(">" + t, int(v) if t == "i" else v) for t, v in zip(tags, values, strict=False))
+        b = bytearray(head + tag_bytes + b"\x00" * (4 - len(tag_bytes) % 4) + body)
+        b = b[: max(0, len(b) - cut)]
+        for i, v in flips:
+            if b:
+                b[i % len(b)] = v
+        return bytes(b)
+
+    return st.builds(build, address, st.lists(tag, min_size=1, max_size=4),
+                     st.lists(st.floats(-1e6, 1e6, width=32), min_size=4, max_size=4), st.sampled_from([0, 0, 1, 4]),
+                     st.lists(st.tuples(st.integers(0, 80), st.integers(0, 255)), max_size=2))
+
+
+@FUZZ
+@given(_numbers_only())
+def test_osc_fast_path_agrees_with_python_osc(data):
+    """Numbers-only messages are unpacked by facerig itself: whatever it accepts, python-osc's parser
+    reads as the same address and the same values of the same types."""
+    from pythonosc import osc_message
+
+    try:
+        (ours,) = osc.decode_packet(data)
+    except osc.OSCDecodeError:
+        return
+    theirs = osc_message.OscMessage(data)
+    assert ours.address == theirs.address
+    assert [type(v) for v in ours.args] == [type(v) for v in theirs.params]
+    assert all(a == b or (a != a and b != b) for a, b in zip(ours.args, theirs.params, strict=True))
 
 
 @FUZZ
