@@ -357,7 +357,7 @@ class OSCController(Controller):
     ``receive`` ("process": UDP is read in a receive process of its own, :mod:`controllers.osc_receive`,
     restarted with backoff if it dies, ``process_restarts``; "thread": on a thread of the server, as TCP is),
     ``batch_ms`` (5: the receive process hands the server its merged values at most this often), ``nice``
-    (5: the receive process's niceness, so that the render goes first when the cores are short).
+    (15: the receive process's niceness, so that the render goes first when the cores are short).
     """
 
     name: ClassVar[str] = "osc"
@@ -381,7 +381,7 @@ class OSCController(Controller):
         self.allow_text = tuple(str(n) for n in self.allow)
         self.receive = str(opts.get("receive", "process"))
         self.batch_s = float(opts.get("batch_ms", 5.0)) / 1e3
-        self.nice = int(opts.get("nice", 5))
+        self.nice = int(opts.get("nice", 15))
         if not 0 <= self.nice <= 19:
             raise ValueError(f"nice: {self.nice}; must be 0 to 19")
         if self.receive not in ("process", "thread"):

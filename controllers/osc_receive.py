@@ -43,7 +43,7 @@ class ReceiveSettings:
     bundle_timetags: bool = False
     udp_reply_factor: int = 8
     batch_s: float = 0.002
-    nice: int = 5
+    nice: int = 15
     kernel_drops: bool = False  # the socket has SO_RXQ_OVFL on: read the kernel's drop count
 
 
@@ -130,9 +130,9 @@ class UDPReader(Reader):
 
     def drain(self, gatherer: Gatherer) -> None:
         sock, size = self.sock, self.settings.max_packet
-        for _ in range(DRAIN_MAX):
+        for i in range(DRAIN_MAX):
             try:
-                if self._cmsg:
+                if self._cmsg and i == 0:  # the kernel's count is cumulative: once a wake-up is enough
                     data, ancillary, _flags, peer = sock.recvmsg(size, self._cmsg)
                     self.kernel_dropped = read_overflow(ancillary, self.kernel_dropped)
                 else:

@@ -6,7 +6,7 @@ imported inside methods so plugin discovery can import this module without it.
 
 Options: ``max_message`` (bytes), ``receive`` ("process", the default: the socket is bound and read in a
 receive process of its own, :mod:`controllers.zmq_receive`, which hands the server merged values; "thread":
-on a thread of the server), ``batch_ms`` (5: how often at most the process hands over) and ``nice`` (5: the
+on a thread of the server), ``batch_ms`` (5: how often at most the process hands over) and ``nice`` (15: the
 process's niceness, so that the render goes first when the cores are short).
 """
 
@@ -40,7 +40,7 @@ class _ZMQControlController(Controller):
         self.max_message = int(self.options.get("max_message", wire.MAX_MESSAGE))
         self.receive = str(self.options.get("receive", "process"))
         self.batch_s = float(self.options.get("batch_ms", 5.0)) / 1e3
-        self.nice = int(self.options.get("nice", 5))
+        self.nice = int(self.options.get("nice", 15))
         if not 0 <= self.nice <= 19:
             raise ValueError(f"nice: {self.nice}; must be 0 to 19")
         if self.receive not in ("process", "thread"):

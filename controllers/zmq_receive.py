@@ -28,7 +28,7 @@ class ReceiveSettings:
     region_dims: Mapping[str, int]
     max_message: int = wire.MAX_MESSAGE
     batch_s: float = 0.002
-    nice: int = 5
+    nice: int = 15
 
 
 def take(g: Gatherer, parts: list[bytes], region_dims: Mapping[str, int], max_message: int, now: float) -> None:

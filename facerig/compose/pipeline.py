@@ -63,6 +63,87 @@ class ExactSource:
         return blended, verts[0], (t1 - t0) * 1e3, (t2 - t1) * 1e3
 
 
+class DecodeHung(Exception):
+    """A region source did not answer within its deadline (or is still in a call that did not)."""
+
+    def __init__(self, detail: str, first: bool) -> None:
+        super().__init__(detail)
+        self.first = first  # the call that just timed out, rather than one refused while it runs on
+
+
+class GuardedSource:
+    """A region source whose calls run on a worker thread of their own, with a deadline.
+
+    A region plugin is code facerig does not control.  One that raises or returns NaN is caught by the
+    :class:`Preparer`; one that *hangs* would stall the frame loop for ever, as a thread cannot be
+    stopped.  So each call waits at most ``hang_s``: past that it raises :class:`DecodeHung`, the region
+    keeps its last good output, and until the hung call returns every later call is refused at once
+    (the loop runs on).  When it does return, its late result is dropped and the region decodes again.
+    """
+
+    def __init__(self, inner: RegionSource, hang_s: float, name: str) -> None:
+        self.inner, self.hang_s, self.name = inner, hang_s, name
+        self.kind = inner.kind
+        self._cv = threading.Condition()
+        self._request: np.ndarray | None = None
+        self._result: tuple[bool, object] | None = None  # (ok, value or exception)
+        self._busy_since: float | None = None
+        self._abandoned = False  # the running call timed out: drop its result
+        self._closed = False
+        self._thread: threading.Thread | None = None
+
+    @property
+    def hung(self) -> bool:
+        """Whether a call that timed out is still running."""
+        with self._cv:
+            return self._abandoned
+
+    def get(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+        with self._cv:
+            if self._busy_since is not None:
+                raise DecodeHung(f"still in a call that began {time.monotonic() - self._busy_since:.1f} s ago",
+                                 first=False)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._work, name=f"facerig-decode-{self.name}", daemon=True)
+                self._thread.start()
+            self._request, self._result, self._busy_since = z, None, time.monotonic()
+            self._cv.notify_all()
+            if not self._cv.wait_for(lambda: self._result is not None, timeout=self.hang_s):
+                self._abandoned = True
+                raise DecodeHung(f"no answer within {self.hang_s:g} s", first=True)
+            (ok, value), self._result = self._result, None
+        if not ok:
+            raise value  # type: ignore[misc]
+        return value  # type: ignore[return-value]
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                self._cv.wait_for(lambda: self._request is not None or self._closed)
+                if self._closed:
+                    return
+                z, self._request = self._request, None
+            try:
+                result: tuple[bool, object] = (True, self.inner.get(z))
+            except Exception as exc:  # noqa: BLE001 - handed to the caller, which contains it
+                result = (False, exc)
+            with self._cv:
+                if self._abandoned:
+                    log.warning("region %s: the decode that hung returned after %.1f s; decoding again", self.name,
+                                time.monotonic() - (self._busy_since or time.monotonic()))
+                    self._abandoned = False
+                else:
+                    self._result = result
+                self._busy_since = None
+                self._cv.notify_all()
+
+    def close(self) -> None:
+        """End the worker (a hung one ends when its call returns; it is a daemon either way)."""
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+
+
 class GridSource:
     """Bilinear lookup in a pre-decoded, pre-blended grid; the blend cost was paid when it was built."""
 
@@ -92,6 +173,7 @@ class DecodeOptions:
     cache_dir: str = ""  # "" = $FACERIG_CACHE or ~/.cache/facerig
     torch_threads: int = 1  # torch's intra-op threads (decoding shares two cores with llvmpipe)
     device: str = "cpu"  # where torch models decode ("cpu" or "cuda")
+    hang_s: float = 2.0  # a region plugin's decode that takes longer is treated as hung (0: no guard)
 
     def validate(self) -> None:
         if self.cache not in ("grid", "none"):
@@ -102,6 +184,8 @@ class DecodeOptions:
             raise ValueError("torch_threads: must be at least 1")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device: expected 'cpu' or 'cuda', got {self.device!r}")
+        if not 0 <= self.hang_s <= 600:
+            raise ValueError(f"hang_s: must be 0 (no guard) to 600 seconds, got {self.hang_s!r}")
 
 
 GRID_BATCH = 2  # latents decoded per call while building a grid
@@ -192,7 +276,7 @@ class Preparer:
         self.always = always  # decode every region every frame (the naive reference pipeline)
         self.decoded: dict[str, np.ndarray] = {}
         self.decodes = 0
-        self.faults: dict[str, dict[str, int]] = {}  # region -> reason -> count (a plugin that raised, NaN out)
+        self.faults: dict[str, dict[str, int]] = {}  # region -> reason -> count (raised, hung, NaN out)
         self.lock = threading.Lock()  # held while the compositor is written; status reads take it
 
     def _fault(self, name: str, reason: str, detail: str) -> None:
@@ -220,6 +304,10 @@ class Preparer:
                 # region's last good patch and vertices (this latent is not tried again until it changes).
                 try:
                     patch, verts, d_ms, b_ms = source.get(z)
+                except DecodeHung as exc:  # tried again next frame: the region recovers once the call returns
+                    if exc.first:
+                        self._fault(name, "decode_hung", str(exc))
+                    continue
                 except Exception as exc:  # noqa: BLE001 - any plugin failure is contained and reported
                     self.decoded[name] = z
                     self._fault(name, "decode_raised", f"{type(exc).__name__}: {exc}")

@@ -30,6 +30,7 @@ from facerig.compose.pipeline import (
     ExactSource,
     GridCancelled,
     GridSource,
+    GuardedSource,
     Prepared,
     Preparer,
     grid_for,
@@ -101,7 +102,7 @@ class Server:
         self.pivot = head_pivot(head.vertices)  # the head pose rotates about this point
         self.control = ControlState(bounds, config.smoothing, mixer=config.mixer)
         self.compositor = Compositor.for_head(head, config.blend)
-        self.preparer = Preparer(self.compositor, {n: ExactSource(m, self.compositor, n) for n, m in self.models.items()})
+        self.preparer = Preparer(self.compositor, {n: self._exact_source(n, m) for n, m in self.models.items()})
         self.controllers: list[Controller] = []
         self.sinks: list[Sink] = []
         self.outputs_off: dict[str, str] = {}  # optional outputs left off at start (no runtime): why
@@ -274,7 +275,9 @@ class Server:
                     self._grids_pending.discard(name)
                     continue
                 with self.preparer.lock:
-                    self.preparer.sources[name] = GridSource(grid)
+                    old, self.preparer.sources[name] = self.preparer.sources.get(name), GridSource(grid)
+                if isinstance(old, GuardedSource):
+                    old.close()
                 self._grids_pending.discard(name)
                 self.grid_info[name] = {"cells": grid.shape[0], "seconds": round(secs, 2), "from_cache": cached}
                 log.info("region %s: latent grid %dx%d %s in %.1f s", name, *grid.shape,
@@ -285,6 +288,12 @@ class Server:
         else:
             self._grid_thread = threading.Thread(target=build, name="facerig-grids", daemon=True)
             self._grid_thread.start()
+
+    def _exact_source(self, name: str, model: Any) -> Any:
+        """The model's own decoder, guarded by a deadline (``[decode] hang_s``) against a plugin that hangs."""
+        exact = ExactSource(model, self.compositor, name)
+        hang_s = self.config.decode.hang_s
+        return GuardedSource(exact, hang_s, name) if hang_s > 0 else exact
 
     def _grid(self, name: str) -> Any | None:
         """The region's latent grid once it is in use (for the page's manifold), else None."""
@@ -319,6 +328,9 @@ class Server:
         if self._grid_thread is not None:
             self._grid_thread.join(timeout=30)
             self._grid_thread = None
+        for source in self.preparer.sources.values():
+            if isinstance(source, GuardedSource):
+                source.close()
         if self.renderer is not None:
             self.renderer.release()
             self.renderer = None

@@ -63,20 +63,25 @@ def _flood(osc_port: int, pull: str, n_osc: int, osc_rate: float, n_zmq: int, zm
     push.connect(pull)
     sent = {"osc": 0, "osc_errors": 0, "zmq": 0, "zmq_full": 0}
 
+    # Everything is built before the flood starts and paced in batches, so that the sender's own cost on
+    # the cores it shares with the server is little more than its sends (a real flood comes from elsewhere).
+    osc_data = [good[i % len(good)] if i % 2 == 0 else bad(i) for i in range(n_osc)]
+    zmq_data = [b'{"eyes": [1, "x"]}' if i % 5 == 4 else
+                control.encode_control({"mouth": [2 * math.sin(i / 40), 2 * math.cos(i / 30)]}) for i in range(n_zmq)]
+
     def zmq_loop() -> None:
         t0 = time.monotonic()
-        for i in range(n_zmq):
-            target = t0 + i / zmq_rate
-            delay = target - time.monotonic()
+        batch = 20
+        for start in range(0, n_zmq, batch):
+            delay = t0 + start / zmq_rate - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            msg = (b'{"eyes": [1, "x"]}' if i % 5 == 4 else
-                   control.encode_control({"mouth": [2 * math.sin(i / 40), 2 * math.cos(i / 30)]}))
-            try:
-                push.send(msg, zmq.NOBLOCK)
-                sent["zmq"] += 1
-            except zmq.Again:
-                sent["zmq_full"] += 1
+            for msg in zmq_data[start:start + batch]:
+                try:
+                    push.send(msg, zmq.NOBLOCK)
+                    sent["zmq"] += 1
+                except zmq.Again:
+                    sent["zmq_full"] += 1
 
     zt = threading.Thread(target=zmq_loop, daemon=True)
     t0 = time.monotonic()
@@ -87,8 +92,7 @@ def _flood(osc_port: int, pull: str, n_osc: int, osc_rate: float, n_zmq: int, zm
         delay = target - time.monotonic()
         if delay > 0:
             time.sleep(delay)
-        for i in range(start, min(start + batch, n_osc)):
-            data = good[i % len(good)] if i % 2 == 0 else bad(i)
+        for data in osc_data[start:start + batch]:
             try:
                 udp.sendto(data, ("127.0.0.1", osc_port))
                 sent["osc"] += 1

@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from facerig.compose.pipeline import DecodeOptions, ExactSource
+from facerig.compose.pipeline import DecodeOptions
 from facerig.control.state import ControlEvent, SmoothingConfig
 from facerig.head import load_head
 from facerig.registry import Registry
@@ -175,7 +175,7 @@ def test_closing_during_a_grid_build_cancels_it(synthetic_head, tmp_path, caplog
     assert not build.is_alive()
     assert server.grid_info == {} and sum(in_grid) < 400 * 400
     assert not list((tmp_path / "grids").glob("*.safetensors"))  # nothing half-built was cached
-    assert all(isinstance(s, ExactSource) for s in server.preparer.sources.values())
+    assert all(s.kind == "exact" for s in server.preparer.sources.values())  # guarded by [decode] hang_s
     assert any("latent grid build cancelled" in r.getMessage() for r in caplog.records), caplog.text
 
 
@@ -243,3 +243,60 @@ def test_a_region_plugin_that_raises_or_gives_nan_keeps_its_last_good_output():
     assert raising.calls == 2 and nan.calls == 2
     out = prep.prepare(_snapshot(0.2, 0.3))  # and the regions recover when the latents move on
     assert set(out.texels) == {"eyes", "mouth"} and comp.stored["eyes"][0, 0, 0] == pytest.approx(0.05)
+
+
+class _Hanging:
+    """A region source that blocks on ``release`` for latents above 0.5 (a plugin that hangs)."""
+
+    kind = "exact"
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
+        self.calls = 0
+
+    def get(self, z):
+        self.calls += 1
+        if z[0] > 0.5:
+            self.release.wait()
+        return np.full((2, 2, 3), float(z[0]) / 4, np.float32), np.zeros((1, 3), np.float32), 0.1, 0.1
+
+
+def test_a_region_plugin_that_hangs_keeps_its_last_good_output_and_recovers():
+    from facerig.compose.pipeline import GuardedSource, Preparer
+
+    comp = _Compositor()
+    inner = _Hanging()
+    guarded = GuardedSource(inner, hang_s=0.2, name="eyes")
+    prep = Preparer(comp, {"eyes": guarded, "mouth": _Source("fine")})
+    try:
+        prep.prepare(_snapshot(0.4, 0.1))
+        good = comp.stored["eyes"].copy()
+        out = prep.prepare(_snapshot(1.0, 0.2))  # the eyes' decode hangs: its deadline passes
+        assert set(out.texels) == {"mouth"} and guarded.hung
+        np.testing.assert_array_equal(comp.stored["eyes"], good)
+        assert prep.faults == {"eyes": {"decode_hung": 1}}
+        for m in (0.3, 0.4, 0.5):  # while the call hangs, later frames are not held up by it
+            out = prep.prepare(_snapshot(0.3, m))
+            assert set(out.texels) == {"mouth"}
+        assert inner.calls == 2 and prep.faults == {"eyes": {"decode_hung": 1}}  # refused, not queued
+        inner.release.set()  # the plugin returns at last: its late result is dropped
+        assert wait_for(lambda: not guarded.hung)
+        out = prep.prepare(_snapshot(0.3, 0.5))  # the same latents as the last frame: decoded now
+        assert set(out.texels) == {"eyes"} and comp.stored["eyes"][0, 0, 0] == pytest.approx(0.075)
+    finally:
+        inner.release.set()
+        guarded.close()
+
+
+def test_a_guarded_source_passes_results_and_errors_through():
+    from facerig.compose.pipeline import GuardedSource
+
+    guarded = GuardedSource(_Source("raise"), hang_s=30.0, name="eyes")
+    try:
+        patch, verts, _, _ = guarded.get(np.array([0.2, 0.0], np.float32))
+        assert patch[0, 0, 0] == pytest.approx(0.05)
+        with pytest.raises(RuntimeError, match="the plugin broke"):
+            guarded.get(np.array([0.9, 0.0], np.float32))
+        assert not guarded.hung
+    finally:
+        guarded.close()
