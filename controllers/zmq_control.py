@@ -6,7 +6,8 @@ imported inside methods so plugin discovery can import this module without it.
 
 Options: ``max_message`` (bytes), ``receive`` ("process", the default: the socket is bound and read in a
 receive process of its own, :mod:`controllers.zmq_receive`, which hands the server merged values; "thread":
-on a thread of the server), ``batch_ms`` (5: how often at most the process hands over) and ``nice`` (15: the
+on a thread of the server), ``curve_secret_key`` and ``curve_clients`` (CURVE, :mod:`facerig.wire.curve`; the serve
+config's ``[zmq]``), ``batch_ms`` (5: how often at most the process hands over) and ``nice`` (15: the
 process's niceness, so that the render goes first when the cores are short).
 """
 
@@ -19,6 +20,7 @@ from typing import Any, ClassVar
 from facerig import ControlEvent, Controller, ControllerContext, FacerigError
 from facerig.control.source import RESTART_MAX_S, RESTART_MIN_S
 from facerig.wire import control as wire
+from facerig.wire.curve import CurveOptions
 
 from .zmq_receive import ReceiveSettings, bind
 
@@ -51,6 +53,7 @@ class _ZMQControlController(Controller):
         self._sock: Any = None
         self._bound = ""
         self._receiver: Any = None  # facerig.control.receive.ReceiveProcess (receive = "process")
+        self._auth: Any = None  # the CURVE client list's authenticator (thread mode)
 
     @property
     def address(self) -> str:
@@ -61,7 +64,7 @@ class _ZMQControlController(Controller):
 
     def _settings(self) -> ReceiveSettings:
         return ReceiveSettings(self.name, self.flag, self.socket_type, dict(self.context.target.region_dims),
-                               self.max_message, self.batch_s, self.nice)
+                               self.max_message, self.batch_s, self.nice, CurveOptions.from_options(self.options))
 
     def _open(self) -> None:
         import zmq
@@ -79,7 +82,7 @@ class _ZMQControlController(Controller):
         else:
             self._zctx = zmq.Context()
             try:
-                self._sock, self._bound = bind(self._zctx, settings, self.endpoint)
+                self._sock, self._bound, self._auth = bind(self._zctx, settings, self.endpoint)
             except FacerigError:
                 self._zctx.term()
                 self._zctx = None
@@ -143,6 +146,9 @@ class _ZMQControlController(Controller):
         if self._sock is not None:
             self._sock.close(linger=0)
             self._sock = None
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None
         if self._zctx is not None:
             self._zctx.term()
             self._zctx = None

@@ -14,6 +14,7 @@ from typing import Any
 
 from facerig.control.receive import Gatherer, Reader, serve
 from facerig.wire import control as wire
+from facerig.wire.curve import CurveOptions, serve_curve
 
 DRAIN_MAX = 512  # messages read per wake-up before the server's channel is looked at again
 
@@ -29,6 +30,7 @@ class ReceiveSettings:
     max_message: int = wire.MAX_MESSAGE
     batch_s: float = 0.002
     nice: int = 15
+    curve: CurveOptions = CurveOptions()  # off unless [zmq] curve_secret_key is set
 
 
 def take(g: Gatherer, parts: list[bytes], region_dims: Mapping[str, int], max_message: int, now: float) -> None:
@@ -52,13 +54,19 @@ def take(g: Gatherer, parts: list[bytes], region_dims: Mapping[str, int], max_me
         g.merge(msg.axes, now, msg.seq, msg.t)
 
 
-def bind(zctx: Any, settings: ReceiveSettings, endpoint: str) -> tuple[Any, str]:
-    """The bound socket and the endpoint it reports; FacerigError with the one line a user should see."""
+def bind(zctx: Any, settings: ReceiveSettings, endpoint: str) -> tuple[Any, str, Any]:
+    """The bound socket, the endpoint it reports and its CURVE authenticator (None: no client list);
+    FacerigError with the one line a user should see."""
     import zmq
 
     from facerig.errors import FacerigError
 
     sock = zctx.socket(getattr(zmq, settings.socket_type))
+    try:
+        auth = serve_curve(zctx, sock, settings.curve)
+    except FacerigError:
+        sock.close(linger=0)
+        raise
     try:
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.MAXMSGSIZE, settings.max_message)  # libzmq drops bigger senders before we see them
@@ -67,10 +75,12 @@ def bind(zctx: Any, settings: ReceiveSettings, endpoint: str) -> tuple[Any, str]
         sock.bind(endpoint)
     except zmq.ZMQError as e:
         sock.close(linger=0)
+        if auth is not None:
+            auth.stop()
         raise FacerigError(f"{settings.name}: cannot bind {endpoint!r}: {e.strerror}; choose another endpoint "
                            f"with {settings.flag} ENDPOINT (or {settings.flag} none)") from None
     last = sock.getsockopt(zmq.LAST_ENDPOINT)
-    return sock, last.decode() if isinstance(last, bytes) else str(last)
+    return sock, last.decode() if isinstance(last, bytes) else str(last), auth
 
 
 class ZMQReader(Reader):
@@ -81,7 +91,7 @@ class ZMQReader(Reader):
         self._zmq = zmq
         self.zctx = zmq.Context()
         try:
-            self.sock, self.bound = bind(self.zctx, settings, endpoint)
+            self.sock, self.bound, self.auth = bind(self.zctx, settings, endpoint)
         except Exception:
             self.zctx.term()
             raise
@@ -112,6 +122,8 @@ class ZMQReader(Reader):
 
     def close(self) -> None:
         self.sock.close(linger=0)
+        if self.auth is not None:
+            self.auth.stop()
         self.zctx.term()
 
 

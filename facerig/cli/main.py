@@ -15,7 +15,7 @@ from facerig import __version__
 from facerig.errors import FacerigError
 
 #: Subcommands in the order ``--help`` lists them; each is the module ``facerig.cli.<name>``.
-SUBCOMMANDS = ("serve", "tap", "send", "midi", "calibrate", "prepare", "train", "map", "distill", "eval", "encode", "render", "bench",
+SUBCOMMANDS = ("serve", "tap", "send", "midi", "keys", "calibrate", "prepare", "train", "map", "distill", "eval", "encode", "render", "bench",
                "plugins")
 
 

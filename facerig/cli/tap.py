@@ -21,6 +21,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     t.add_argument("--frames", type=positive_int, help="stop after N messages (default: until Ctrl-C)")
     t.add_argument("--out", type=Path, help="folder to save frame_SEQ.png|.jpg / mesh_SEQ.obj into")
     t.add_argument("--timeout", type=positive_float, default=10.0, help="give up when nothing arrives (s)")
+    t.add_argument("--curve-server-key", type=Path, metavar="FILE",
+                   help="the server's public key (server.key from facerig keys) when its stream speaks CURVE")
+    t.add_argument("--curve-client-key", type=Path, metavar="FILE",
+                   help="this client's secret key (NAME.key_secret from facerig keys --client NAME)")
     return t
 
 
@@ -34,7 +38,12 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    from facerig.errors import FacerigError
+
+    if (args.curve_server_key is None) != (args.curve_client_key is None):
+        raise FacerigError("facerig tap: --curve-server-key and --curve-client-key go together")
+    curve = (args.curve_server_key, args.curve_client_key) if args.curve_server_key else None
     res = tap(args.endpoint, args.topic, args.frames, args.out, args.timeout,
-              report=lambda line: print(line, flush=True), stop=lambda: stop["now"])
+              report=lambda line: print(line, flush=True), stop=lambda: stop["now"], curve=curve)
     print(f"tap: {res.summary()}" + (f"; saved {len(res.saved)} files to {args.out}" if args.out else ""))
     return 0

@@ -95,6 +95,22 @@ class PluginInstance:
 
 
 @dataclass(frozen=True)
+class ZmqOptions:
+    """``[zmq]``: CURVE on every ZeroMQ endpoint facerig binds (control in, the frame stream out)."""
+
+    curve_secret_key: str = ""  # the server's NAME.key_secret (facerig keys DIR); "" = CURVE off
+    curve_clients: str = ""  # a folder of allowed clients' NAME.key files; "" = any client with the server key
+
+    def validate(self) -> None:
+        if self.curve_clients and not self.curve_secret_key:
+            raise ValueError("curve_clients: needs curve_secret_key (the server's own key) too")
+        if self.curve_secret_key and not Path(self.curve_secret_key).is_file():
+            raise ValueError(f"curve_secret_key: {self.curve_secret_key} is not a file (make one with facerig keys DIR)")
+        if self.curve_clients and not Path(self.curve_clients).is_dir():
+            raise ValueError(f"curve_clients: {self.curve_clients} is not a folder of client certificates")
+
+
+@dataclass(frozen=True)
 class OSCOptions:
     bundle_timetags: bool = False  # apply bundles at their time tag instead of immediately
     # senders allowed (addresses or networks, e.g. ["192.168.1.0/24"]); () = whoever can reach the port
@@ -282,6 +298,7 @@ class ServeConfig:
     smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
     mixer: MixerConfig = field(default_factory=MixerConfig)
     osc: OSCOptions = field(default_factory=OSCOptions)
+    zmq: ZmqOptions = field(default_factory=ZmqOptions)
     midi: MidiOptions = field(default_factory=MidiOptions)
     web: WebOptions = field(default_factory=WebOptions)
     capture: CaptureOptions = field(default_factory=CaptureOptions)

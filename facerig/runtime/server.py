@@ -156,7 +156,7 @@ class Server:
             topology = Topology(self.head.triangles, self.head.uvs)
             # Every [sinks] key (each sink reads its own) and the frame rate, which an encoder needs.
             sink_opts = {**dataclasses.asdict(cfg.sinks), "fps": cfg.fps, "vmc_in": cfg.endpoints.vmc,
-                         "width": cfg.width, "height": cfg.height}
+                         "width": cfg.width, "height": cfg.height, **dataclasses.asdict(cfg.zmq)}
             target = self.control if self.show is None else self.show.tap(self.control)
             context = ControllerContext(target, self.status, show=self.show, view=self.view, learn=self.learn,
                                         calibration=self.calibration)
@@ -236,6 +236,8 @@ class Server:
             return {**dataclasses.asdict(cfg.midi), "show_dir": "" if cfg.show == "none" else cfg.show}
         if key == "web":
             return dataclasses.asdict(cfg.web)
+        if key in ("zmq_in", "zmq_pull"):  # CURVE, when [zmq] turns it on
+            return dataclasses.asdict(cfg.zmq)
         if key == "capture":  # the calibration file defaults to the show folder's
             return {**dataclasses.asdict(cfg.capture), "show_dir": "" if cfg.show == "none" else cfg.show}
         return {}

@@ -22,6 +22,7 @@ import numpy as np
 
 from facerig import FacerigError, Frame, Sink
 from facerig.wire import stream
+from facerig.wire.curve import CurveOptions, serve_curve
 
 
 class ZMQPubSink(Sink):
@@ -39,9 +40,16 @@ class ZMQPubSink(Sink):
         self._sock.setsockopt(zmq.SNDHWM, int(self.options.get("sndhwm", 2)))
         self._sock.setsockopt(zmq.LINGER, 0)
         try:
+            self._auth = serve_curve(self._ctx, self._sock, CurveOptions.from_options(self.options))
+        except FacerigError:
+            self._sock.close(0)
+            raise
+        try:
             self._sock.bind(self.endpoint)
         except zmq.ZMQError as exc:
             self._sock.close(0)
+            if self._auth is not None:
+                self._auth.stop()
             raise FacerigError(f"cannot bind the frame stream to {self.endpoint} ({exc}); "
                                f"choose another with {self.flag}") from None
         self.bound_endpoint = self._sock.getsockopt_string(zmq.LAST_ENDPOINT)
@@ -128,3 +136,6 @@ class ZMQPubSink(Sink):
         sock = getattr(self, "_sock", None)
         if sock is not None:
             sock.close(0)
+        auth = getattr(self, "_auth", None)
+        if auth is not None:
+            auth.stop()

@@ -118,6 +118,10 @@ def _web(port: int, stop: threading.Event) -> None:
     asyncio.run(run())
 
 
+def _tail(path: Path, lines: int = 30) -> str:
+    return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+
+
 def campaign(minutes: float, head: Path | None, sample_s: float, workdir: Path) -> dict[str, Any]:
     from facerig.tools.serving import frame_socket, free_port, latent_sender, stop_server, wait_until_up
     from facerig.tools.serving import status as server_status
@@ -140,11 +144,14 @@ def campaign(minutes: float, head: Path | None, sample_s: float, workdir: Path) 
            "--livelink-out", f"127.0.0.1:{port['livelink_out']}"]
     if head is not None:
         cmd += ["--head", str(head)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log_path = workdir / "serve.log"  # a file, never a pipe nobody reads (a full pipe blocks the server's log)
+    log_file = log_path.open("wb")
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file)
     stop = threading.Event()
     counts = {k: 0 for k in rx} | {"frames": 0}
     threads: list[threading.Thread] = []
     samples: list[dict[str, Any]] = []
+    t0 = time.monotonic()
     try:
         wait_until_up(proc, osc)
         for target, args in [(latent_sender, (pull, stop)), (_osc_udp, (osc, stop)), (_osc_tcp, (osc, stop)),
@@ -177,7 +184,9 @@ def campaign(minutes: float, head: Path | None, sample_s: float, workdir: Path) 
         stop.set()
         for t in threads:
             t.join(5)
+        exited_at = None if proc.poll() is None else round(time.monotonic() - t0, 1) if samples else 0.0
         stop_server(proc)
+        log_file.close()
         for s in rx.values():
             s.close()
     first = next((x for x in samples if x["t_s"] >= 60), samples[0] if samples else None)
@@ -186,7 +195,9 @@ def campaign(minutes: float, head: Path | None, sample_s: float, workdir: Path) 
         raise RuntimeError("no samples: the server exited early")
     grow_mb = (last["server"]["rss_kb"] - first["server"]["rss_kb"]) / 1024
     return {
-        "minutes": minutes, "samples": len(samples), "server_exited": proc.returncode not in (0, -15, None),
+        "minutes": minutes, "samples": len(samples), "server_exited_at_s": exited_at,
+        "server_returncode": proc.returncode if exited_at is not None else None,
+        "server_log": str(log_path), "server_log_tail": _tail(log_path) if exited_at is not None else "",
         "rss_mb_at_1min": round(first["server"]["rss_kb"] / 1024, 1), "rss_mb_end": round(last["server"]["rss_kb"] / 1024, 1),
         "rss_growth_mb": round(grow_mb, 1),
         "rss_mb_max": round(max(x["server"]["rss_kb"] for x in samples if x["server"]) / 1024, 1),
@@ -196,7 +207,7 @@ def campaign(minutes: float, head: Path | None, sample_s: float, workdir: Path) 
         "received": {k: last[k] for k in counts}, "fps": st.get("fps"),
         "sinks_dropped": {k: v.get("dropped") for k, v in (st.get("sinks") or {}).items()},
         "sources_bad": {k: v.get("bad") for k, v in (st.get("sources") or {}).items()},
-        "holds": grow_mb < 50 and last["server"]["fds"] <= first["server"]["fds"],
+        "holds": exited_at is None and grow_mb < 50 and last["server"]["fds"] <= first["server"]["fds"],
         "series": samples,
     }
 
@@ -209,10 +220,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--head", type=Path)
     p.add_argument("--sample-s", type=float, default=10.0)
     p.add_argument("--json", type=Path)
+    p.add_argument("--workdir", type=Path, help="keep the clip, the show and the server's log here (default: a "
+                                                 "temporary folder, removed at the end)")
     args = p.parse_args(argv)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    with tempfile.TemporaryDirectory(prefix="facerig-soak-") as tmp:
-        r = campaign(args.minutes, args.head, args.sample_s, Path(tmp))
+    if args.workdir is not None:
+        r = campaign(args.minutes, args.head, args.sample_s, args.workdir)
+    else:
+        with tempfile.TemporaryDirectory(prefix="facerig-soak-") as tmp:
+            r = campaign(args.minutes, args.head, args.sample_s, Path(tmp))
     if args.json:
         args.json.write_text(json.dumps(r, indent=1) + "\n")
     print(json.dumps({k: v for k, v in r.items() if k != "series"}, indent=1))

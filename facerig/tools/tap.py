@@ -55,8 +55,10 @@ def tap(
     timeout: float = 10.0,
     report: Callable[[str], None] | None = None,
     stop: Callable[[], bool] = lambda: False,
+    curve: tuple[Path, Path] | None = None,
 ) -> TapResult:
-    """Receive ``frames`` messages of ``topic`` (forever when None); raise FacerigError on a silent stream."""
+    """Receive ``frames`` messages of ``topic`` (forever when None); raise FacerigError on a silent stream.
+    ``curve``: (the server's public key file, this client's secret key file) for a stream that speaks CURVE."""
     import zmq
     from PIL import Image
 
@@ -69,6 +71,14 @@ def tap(
     sock.setsockopt(zmq.RCVHWM, 64)
     sock.setsockopt(zmq.LINGER, 0)
     sock.setsockopt(zmq.SUBSCRIBE, topic.encode())
+    if curve is not None:
+        from facerig.wire.curve import connect_curve
+
+        try:
+            connect_curve(sock, *curve)
+        except FacerigError:
+            sock.close(0)
+            raise
     if topic == "mesh" and out is not None:
         sock.setsockopt(zmq.SUBSCRIBE, stream.TOPOLOGY)
     try:
