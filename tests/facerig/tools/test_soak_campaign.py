@@ -14,7 +14,7 @@ def test_a_short_soak_drives_every_source_and_output_and_samples_the_server(tmp_
     from facerig.tools.soak_campaign import campaign
 
     r = campaign(0.25, None, 2.0, tmp_path)
-    assert r["samples"] >= 4 and not r["server_exited"]
+    assert r["samples"] >= 4 and r["server_exited_at_s"] is None, r["server_log_tail"]
     assert all(n > 0 for n in r["received"].values()), r["received"]  # frames, video, VMC out, Live Link out
     assert r["sources_bad"] and all(v == 0 for v in r["sources_bad"].values()), r["sources_bad"]
     assert set(r["sources_bad"]) >= {"osc", "vmc", "zmq_pull", "web", "capture"}
