@@ -31,6 +31,7 @@ from typing import Any, ClassVar
 
 from facerig import ControlEvent, Controller, ControllerContext, FacerigError
 from facerig.control.mixer import check_source_name
+from facerig.control.receive import ReceiveOptions
 from facerig.control.source import RESTART_MAX_S, RESTART_MIN_S, ShowError
 from facerig.control.state import HEAD
 from facerig.wire import control as wire_control
@@ -379,15 +380,7 @@ class OSCController(Controller):
         self.udp_reply_factor = int(opts.get("udp_reply_factor", 8))  # non-loopback: reply <= factor x request
         self.allow = networks(opts.get("allow") or ())  # () = every sender that can reach the port
         self.allow_text = tuple(str(n) for n in self.allow)
-        self.receive = str(opts.get("receive", "process"))
-        self.batch_s = float(opts.get("batch_ms", 5.0)) / 1e3
-        self.nice = int(opts.get("nice", 15))
-        if not 0 <= self.nice <= 19:
-            raise ValueError(f"nice: {self.nice}; must be 0 to 19")
-        if self.receive not in ("process", "thread"):
-            raise ValueError(f"receive: {self.receive!r}; must be 'process' or 'thread'")
-        if not 0 <= self.batch_s <= 0.1:
-            raise ValueError(f"batch_ms: {self.batch_s * 1e3:g}; must be 0 to 100")
+        self.receiving = ReceiveOptions.from_options(opts)  # receive, batch_ms, nice
         if not (self.tcp_idle_s >= 0 and math.isfinite(self.tcp_idle_s)):
             raise ValueError(f"tcp_idle_s: {self.tcp_idle_s}; must be a finite number of seconds >= 0")
         if not 1 <= self.udp_reply_factor <= 1000:
@@ -500,7 +493,7 @@ class OSCController(Controller):
             self._tcp = tcp
             break
         self._udp = udp
-        if self.receive == "process":
+        if self.receiving.process:
             try:
                 self._start_receiver()
             except FacerigError:
@@ -517,8 +510,8 @@ class OSCController(Controller):
 
         settings = ReceiveSettings(
             region_dims=dict(self.context.target.region_dims), max_packet=self.max_packet, allow=self.allow_text,
-            bundle_timetags=self.bundle_timetags, udp_reply_factor=self.udp_reply_factor, batch_s=self.batch_s,
-            nice=self.nice, kernel_drops=self._kernel_drops is not None)
+            bundle_timetags=self.bundle_timetags, udp_reply_factor=self.udp_reply_factor, batch_s=self.receiving.batch_s,
+            nice=self.receiving.nice, kernel_drops=self._kernel_drops is not None)
         self._receiver = ReceiveProcess("osc", run, (self._udp, settings))
         self._receiver.start()
 
@@ -657,7 +650,7 @@ class OSCController(Controller):
         # An empty datagram and a connection to ourselves end the blocking recvfrom and accept at once;
         # where they cannot be sent, the sockets' timeouts end the loops soon anyway.
         for sock, kind in ((self._udp, socket.SOCK_DGRAM), (self._tcp, socket.SOCK_STREAM)):
-            if sock is None or (kind == socket.SOCK_DGRAM and self.receive == "process"):
+            if sock is None or (kind == socket.SOCK_DGRAM and self.receiving.process):
                 continue
             host, port = sock.getsockname()[:2]
             loopback = {"0.0.0.0": "127.0.0.1", "::": "::1"}.get(host, host)

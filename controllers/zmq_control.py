@@ -18,6 +18,7 @@ from collections.abc import Mapping
 from typing import Any, ClassVar
 
 from facerig import ControlEvent, Controller, ControllerContext, FacerigError
+from facerig.control.receive import ReceiveOptions
 from facerig.control.source import RESTART_MAX_S, RESTART_MIN_S
 from facerig.wire import control as wire
 from facerig.wire.curve import CurveOptions
@@ -40,15 +41,7 @@ class _ZMQControlController(Controller):
                  options: Mapping[str, Any] | None = None) -> None:
         super().__init__(endpoint or self.default_endpoint, context, options)
         self.max_message = int(self.options.get("max_message", wire.MAX_MESSAGE))
-        self.receive = str(self.options.get("receive", "process"))
-        self.batch_s = float(self.options.get("batch_ms", 5.0)) / 1e3
-        self.nice = int(self.options.get("nice", 15))
-        if not 0 <= self.nice <= 19:
-            raise ValueError(f"nice: {self.nice}; must be 0 to 19")
-        if self.receive not in ("process", "thread"):
-            raise ValueError(f"receive: {self.receive!r}; must be 'process' or 'thread'")
-        if not 0 <= self.batch_s <= 0.1:
-            raise ValueError(f"batch_ms: {self.batch_s * 1e3:g}; must be 0 to 100")
+        self.receiving = ReceiveOptions.from_options(self.options)  # receive, batch_ms, nice
         self._zctx: Any = None
         self._sock: Any = None
         self._bound = ""
@@ -64,14 +57,14 @@ class _ZMQControlController(Controller):
 
     def _settings(self) -> ReceiveSettings:
         return ReceiveSettings(self.name, self.flag, self.socket_type, dict(self.context.target.region_dims),
-                               self.max_message, self.batch_s, self.nice, CurveOptions.from_options(self.options))
+                               self.max_message, self.receiving.batch_s, self.receiving.nice, CurveOptions.from_options(self.options))
 
     def _open(self) -> None:
         import zmq
 
         _check_tcp_port(self.endpoint, self.name, self.flag)
         settings = self._settings()
-        if self.receive == "process":
+        if self.receiving.process:
             from facerig.control.receive import ReceiveProcess
 
             from .zmq_receive import run

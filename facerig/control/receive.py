@@ -48,6 +48,30 @@ START_TIMEOUT_S = 60.0  # a spawn imports numpy and the protocol's modules: seco
 Axes = tuple[tuple[str, int, float], ...]
 
 
+@dataclass(frozen=True)
+class ReceiveOptions:
+    """A controller's options for its receive process: ``receive`` ("process" | "thread"), ``batch_ms`` (at
+    most one hand-over this often; 5) and ``nice`` (the process's niceness; 15)."""
+
+    process: bool = True
+    batch_s: float = 0.005
+    nice: int = 15
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any]) -> ReceiveOptions:
+        """ValueError naming the option for a bad value."""
+        receive = str(options.get("receive", "process"))
+        batch_s = float(options.get("batch_ms", 5.0)) / 1e3
+        nice = int(options.get("nice", 15))
+        if receive not in ("process", "thread"):
+            raise ValueError(f"receive: {receive!r}; must be 'process' or 'thread'")
+        if not 0 <= batch_s <= 0.1:
+            raise ValueError(f"batch_ms: {batch_s * 1e3:g}; must be 0 to 100")
+        if not 0 <= nice <= 19:
+            raise ValueError(f"nice: {nice}; must be 0 to 19")
+        return cls(receive == "process", batch_s, nice)
+
+
 @dataclass
 class Batch:
     """One hand-over to the server: ordered items, counter deltas, the kernel's drop count.
