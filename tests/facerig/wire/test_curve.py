@@ -60,9 +60,9 @@ def test_a_file_that_is_not_a_key_is_one_clear_error(keys, tmp_path):
         ZmqOptions(curve_clients=str(folder / "clients")).validate()
 
 
-def _handshake(sock) -> str:
-    """Wait for the client socket's first handshake result: OK or FAILED."""
-    mon = sock.get_monitor_socket()
+def _handshake(sock, mon) -> str:
+    """Wait for the client socket's first handshake result on its monitor (attached before it connected,
+    so that no event is missed): OK or FAILED."""
     try:
         while mon.poll(int(HANG_GUARD_S * 1000)):
             event = recv_monitor_message(mon)["event"]
@@ -95,7 +95,8 @@ def test_control_speaks_curve_and_lets_in_only_listed_clients(keys, receive):
                 connect_curve(push, folder / "server.key", folder / "desk.key_secret")
             elif who == "stranger":  # has the server's public key, but is not on the list
                 connect_curve(push, folder / "server.key", other / "stranger.key_secret")
-            handshake = threading.Thread(target=lambda w=who, s=push: results.__setitem__(w, _handshake(s)))
+            mon = push.get_monitor_socket()
+            handshake = threading.Thread(target=lambda w=who, s=push, m=mon: results.__setitem__(w, _handshake(s, m)))
             push.connect(ctrl.address)
             handshake.start()
             push.send(json.dumps({"eyes": [value, 0.0]}).encode())
@@ -143,7 +144,8 @@ def test_the_frame_stream_speaks_curve(keys, tmp_path):
                   curve=(folder / "server.key", folder / "desk.key_secret"))
         assert res.frames == 3
         result = {}
-        t = threading.Thread(target=lambda: result.__setitem__("plain", _handshake(plain)))
+        mon = plain.get_monitor_socket()
+        t = threading.Thread(target=lambda: result.__setitem__("plain", _handshake(plain, mon)))
         plain.connect(sink.bound_endpoint)
         t.start()
         t.join()
