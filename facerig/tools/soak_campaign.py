@@ -118,6 +118,33 @@ def _web(port: int, stop: threading.Event) -> None:
     asyncio.run(run())
 
 
+def plot(result: dict[str, Any], path: Path) -> None:
+    """Resident memory and file descriptors of the server (and its children's memory) over the soak."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = [x for x in result["series"] if x["server"]]
+    t = [x["t_s"] / 60 for x in series]
+    fig, (mem, fds) = plt.subplots(2, 1, figsize=(7, 4.5), sharex=True)
+    mem.plot(t, [x["server"]["rss_kb"] / 1024 for x in series], label="server")
+    width = max(len(x["children"]) for x in series)
+    for i in range(width):
+        mem.plot(t, [x["children"][i]["rss_kb"] / 1024 if i < len(x["children"]) else float("nan") for x in series],
+                 lw=0.8, label=f"child {i + 1}")
+    mem.set_ylabel("resident MB")
+    mem.legend(fontsize=7, ncol=3)
+    mem.set_title(f"soak: {result['minutes']:g} min, server +{result['rss_growth_mb']:g} MB after the first minute")
+    fds.plot(t, [x["server"]["fds"] for x in series], color="C3")
+    fds.set_ylabel("server fds")
+    fds.set_xlabel("minutes")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _tail(path: Path, lines: int = 30) -> str:
     return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
 
@@ -220,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--head", type=Path)
     p.add_argument("--sample-s", type=float, default=10.0)
     p.add_argument("--json", type=Path)
+    p.add_argument("--plot", type=Path, metavar="PNG", help="a figure of memory and file descriptors over time")
     p.add_argument("--workdir", type=Path, help="keep the clip, the show and the server's log here (default: a "
                                                  "temporary folder, removed at the end)")
     args = p.parse_args(argv)
@@ -231,6 +259,8 @@ def main(argv: list[str] | None = None) -> int:
             r = campaign(args.minutes, args.head, args.sample_s, Path(tmp))
     if args.json:
         args.json.write_text(json.dumps(r, indent=1) + "\n")
+    if args.plot:
+        plot(r, args.plot)
     print(json.dumps({k: v for k, v in r.items() if k != "series"}, indent=1))
     return 0 if r["holds"] else 1
 

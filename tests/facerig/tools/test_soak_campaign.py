@@ -11,7 +11,7 @@ pytest.importorskip("aiohttp", reason="the soak drives the control page's WebSoc
 
 
 def test_a_short_soak_drives_every_source_and_output_and_samples_the_server(tmp_path):
-    from facerig.tools.soak_campaign import campaign
+    from facerig.tools.soak_campaign import campaign, plot
 
     r = campaign(0.25, None, 2.0, tmp_path)
     assert r["samples"] >= 4 and r["server_exited_at_s"] is None, r["server_log_tail"]
@@ -19,3 +19,5 @@ def test_a_short_soak_drives_every_source_and_output_and_samples_the_server(tmp_
     assert r["sources_bad"] and all(v == 0 for v in r["sources_bad"].values()), r["sources_bad"]
     assert set(r["sources_bad"]) >= {"osc", "vmc", "zmq_pull", "web", "capture"}
     assert r["rss_mb_end"] > 0 and r["fds_end"] > 0
+    plot(r, tmp_path / "soak.png")
+    assert (tmp_path / "soak.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
