@@ -32,7 +32,7 @@ from typing import Any, ClassVar
 from facerig import ControlEvent, Controller, ControllerContext, FacerigError
 from facerig.control.mixer import check_source_name
 from facerig.control.receive import ReceiveOptions
-from facerig.control.source import RESTART_MAX_S, RESTART_MIN_S, ShowError
+from facerig.control.source import ShowError
 from facerig.control.state import HEAD
 from facerig.wire import control as wire_control
 from facerig.wire import osc as wire
@@ -510,18 +510,15 @@ class OSCController(Controller):
 
         settings = ReceiveSettings(
             region_dims=dict(self.context.target.region_dims), max_packet=self.max_packet, allow=self.allow_text,
-            bundle_timetags=self.bundle_timetags, udp_reply_factor=self.udp_reply_factor, batch_s=self.receiving.batch_s,
-            nice=self.receiving.nice, kernel_drops=self._kernel_drops is not None)
+            bundle_timetags=self.bundle_timetags, udp_reply_factor=self.udp_reply_factor, receiving=self.receiving,
+            kernel_drops=self._kernel_drops is not None)
         self._receiver = ReceiveProcess("osc", run, (self._udp, settings))
         self._receiver.start()
 
     def apply_batch(self, batch: Any) -> None:
         """One batch of the receive process (:class:`facerig.control.receive.Batch`): its counts, its merged
         values as one control event per segment, its forwarded packets through :meth:`handle_packet`."""
-        for what, n in batch.counts.items():
-            self.count(what, n)
-        for reason, n in batch.bad.items():
-            self.count_bad(reason, batch.details.get(reason, ""), n)
+        self.add_counts(batch.counts, batch.bad, batch.details)
         if batch.kernel_dropped is not None:
             self._kernel_drops = batch.kernel_dropped
         sock = self._udp
@@ -537,7 +534,7 @@ class OSCController(Controller):
 
     def _run(self) -> None:
         if self._receiver is not None:
-            self._receiver.run(self.stopping, self.apply_batch, self.count, POLL_S, RESTART_MIN_S, RESTART_MAX_S)
+            self._receiver.run(self.stopping, self.apply_batch, self.count, POLL_S)
             return
         sock = self._udp
         assert sock is not None

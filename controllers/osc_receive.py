@@ -22,7 +22,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from facerig.control.receive import Gatherer, Reader, serve
+from facerig.control.receive import Gatherer, Reader, ReceiveOptions, serve
 from facerig.control.source import SO_RXQ_OVFL, read_overflow
 from facerig.wire import osc as wire
 
@@ -42,8 +42,7 @@ class ReceiveSettings:
     allow: tuple[str, ...] = ()
     bundle_timetags: bool = False
     udp_reply_factor: int = 8
-    batch_s: float = 0.002
-    nice: int = 15
+    receiving: ReceiveOptions = ReceiveOptions()  # batch_ms, nice
     kernel_drops: bool = False  # the socket has SO_RXQ_OVFL on: read the kernel's drop count
 
 
@@ -153,4 +152,4 @@ class UDPReader(Reader):
 
 def run(conn: Any, sock: socket.socket, settings: ReceiveSettings) -> None:
     """The receive process (spawned by the OSC controller with ``receive = "process"``)."""
-    serve(conn, lambda: UDPReader(sock, settings), settings.batch_s, settings.nice)
+    serve(conn, lambda: UDPReader(sock, settings), settings.receiving.batch_s, settings.receiving.nice)

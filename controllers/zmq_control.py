@@ -19,11 +19,10 @@ from typing import Any, ClassVar
 
 from facerig import ControlEvent, Controller, ControllerContext, FacerigError
 from facerig.control.receive import ReceiveOptions
-from facerig.control.source import RESTART_MAX_S, RESTART_MIN_S
 from facerig.wire import control as wire
 from facerig.wire.curve import CurveOptions
 
-from .zmq_receive import ReceiveSettings, bind
+from .zmq_receive import ReceiveSettings, bind, decode
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +56,7 @@ class _ZMQControlController(Controller):
 
     def _settings(self) -> ReceiveSettings:
         return ReceiveSettings(self.name, self.flag, self.socket_type, dict(self.context.target.region_dims),
-                               self.max_message, self.receiving.batch_s, self.receiving.nice, CurveOptions.from_options(self.options))
+                               self.max_message, self.receiving, CurveOptions.from_options(self.options))
 
     def _open(self) -> None:
         import zmq
@@ -84,10 +83,7 @@ class _ZMQControlController(Controller):
 
     def apply_batch(self, batch: Any) -> None:
         """One batch of the receive process (:class:`facerig.control.receive.Batch`)."""
-        for what, n in batch.counts.items():
-            self.count(what, n)
-        for reason, n in batch.bad.items():
-            self.count_bad(reason, batch.details.get(reason, ""), n)
+        self.add_counts(batch.counts, batch.bad, batch.details)
         for item in batch.items:
             if item[0] == "axes":
                 _, axes, received, seq, t = item
@@ -99,7 +95,7 @@ class _ZMQControlController(Controller):
         import zmq
 
         if self._receiver is not None:
-            self._receiver.run(self.stopping, self.apply_batch, self.count, POLL_MS / 1e3, RESTART_MIN_S, RESTART_MAX_S)
+            self._receiver.run(self.stopping, self.apply_batch, self.count, POLL_MS / 1e3)
             return
         sock = self._sock
         while not self.stopping.is_set():
@@ -120,11 +116,8 @@ class _ZMQControlController(Controller):
     def handle_message(self, parts: list[bytes]) -> None:
         """Validate one ZeroMQ message (its frames) and apply it; bad ones are counted, not raised."""
         self.count("received")
-        if len(parts) != 1:
-            self.count_bad("multipart", f"{len(parts)} frames; send one object per single-part message")
-            return
         try:
-            msg = wire.decode_control(parts[0], self.context.target.region_dims, self.max_message)
+            msg = decode(parts, self.context.target.region_dims, self.max_message)
         except wire.ControlDecodeError as e:
             self.count_bad(e.reason, e.detail)
             return

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from facerig.control.receive import Gatherer, Reader, serve
+from facerig.control.receive import Gatherer, Reader, ReceiveOptions, serve
 from facerig.wire import control as wire
 from facerig.wire.curve import CurveOptions, serve_curve
 
@@ -28,19 +28,21 @@ class ReceiveSettings:
     socket_type: str  # "SUB" | "PULL"
     region_dims: Mapping[str, int]
     max_message: int = wire.MAX_MESSAGE
-    batch_s: float = 0.002
-    nice: int = 15
+    receiving: ReceiveOptions = ReceiveOptions()  # batch_ms, nice
     curve: CurveOptions = CurveOptions()  # off unless [zmq] curve_secret_key is set
+
+
+def decode(parts: list[bytes], region_dims: Mapping[str, int], max_message: int) -> wire.ControlMessage:
+    """One ZeroMQ message (its frames) -> its control message; ControlDecodeError otherwise."""
+    if len(parts) != 1:
+        raise wire.ControlDecodeError("multipart", f"{len(parts)} frames; send one object per single-part message")
+    return wire.decode_control(parts[0], region_dims, max_message)
 
 
 def take(g: Gatherer, parts: list[bytes], region_dims: Mapping[str, int], max_message: int, now: float) -> None:
     """One ZeroMQ message into ``g``.  One that sets the smoothing is forwarded (the server counts it)."""
-    if len(parts) != 1:
-        g.count("received")
-        g.count_bad("multipart", f"{len(parts)} frames; send one object per single-part message")
-        return
     try:
-        msg = wire.decode_control(parts[0], region_dims, max_message)
+        msg = decode(parts, region_dims, max_message)
     except wire.ControlDecodeError as e:
         g.count("received")
         g.count_bad(e.reason, e.detail)
@@ -129,4 +131,4 @@ class ZMQReader(Reader):
 
 def run(conn: Any, settings: ReceiveSettings, endpoint: str) -> None:
     """The receive process (spawned by a ZeroMQ control controller with ``receive = "process"``)."""
-    serve(conn, lambda: ZMQReader(settings, endpoint), settings.batch_s, settings.nice)
+    serve(conn, lambda: ZMQReader(settings, endpoint), settings.receiving.batch_s, settings.receiving.nice)

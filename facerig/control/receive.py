@@ -34,6 +34,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from facerig.control.source import Backoff
 from facerig.errors import FacerigError
 
 log = logging.getLogger(__name__)
@@ -274,7 +275,7 @@ class ReceiveProcess:
         self._mp = multiprocessing.get_context("spawn")  # never fork a server with GL and ZeroMQ threads
         self._proc: Any = None
         self._conn: Any = None
-        self.restarts = 0
+        self._backoff = Backoff()
 
     @property
     def pid(self) -> int | None:
@@ -302,6 +303,7 @@ class ReceiveProcess:
         if "error" in info:
             self.stop()
             raise FacerigError(str(info["error"]))
+        self._backoff.started()
         return info
 
     def take(self, timeout: float) -> Batch | None:
@@ -339,18 +341,17 @@ class ReceiveProcess:
             conn.close()
 
     def run(self, stopping: Any, apply: Callable[[Batch], None], count: Callable[[str], None],
-            poll_s: float, restart_min_s: float, restart_max_s: float) -> None:
-        """Take batches until ``stopping``; a process that died is started again after a backoff
-        (``restart_min_s`` doubling to ``restart_max_s``), counted by ``count("process_restarts")``."""
+            poll_s: float) -> None:
+        """Take batches until ``stopping``; a process that died is started again after the controllers'
+        :class:`~facerig.control.source.Backoff`, counted by ``count("process_restarts")``."""
         while not stopping.is_set():
             try:
                 batch = self.take(poll_s)
             except EOFError:
                 if stopping.is_set():
                     return
-                self.restarts += 1
                 count("process_restarts")
-                delay = min(restart_min_s * 2 ** (self.restarts - 1), restart_max_s)
+                delay = self._backoff.next()
                 exitcode = self._proc.exitcode if self._proc is not None else None
                 log.warning("%s: the receive process ended (exit %s); starting it again in %.1f s",
                             self.name, exitcode, delay)
@@ -360,8 +361,8 @@ class ReceiveProcess:
                         self.start()
                         break
                     except FacerigError as e:
-                        log.warning("%s: %s; trying again in %.1f s", self.name, e, restart_max_s)
-                        delay = restart_max_s
+                        delay = self._backoff.next()
+                        log.warning("%s: %s; trying again in %.1f s", self.name, e, delay)
                 continue
             if batch is not None:
                 apply(batch)

@@ -118,6 +118,27 @@ _CMSG_SPACE = socket.CMSG_SPACE(4) if hasattr(socket, "CMSG_SPACE") else 0
 RESTART_MIN_S, RESTART_MAX_S, RESTART_RESET_S = 0.1, 5.0, 10.0  # a dead controller loop's restart backoff
 
 
+class Backoff:
+    """Delays before starting again something that died: 0.1 s doubling to 5 s, back to 0.1 s once it
+    has run 10 s (a controller loop, a receive process)."""
+
+    def __init__(self) -> None:
+        self._low, self._high, self._reset_s = RESTART_MIN_S, RESTART_MAX_S, RESTART_RESET_S
+        self._delay = self._low
+        self._since = time.monotonic()
+
+    def started(self) -> None:
+        """It (re)started now."""
+        self._since = time.monotonic()
+
+    def next(self) -> float:
+        """It died: how long to wait before the next start."""
+        if time.monotonic() - self._since > self._reset_s:
+            self._delay = self._low
+        delay, self._delay = self._delay, min(self._delay * 2, self._high)
+        return delay
+
+
 class Controller(ABC):
     """A source of control events running in its own named thread(s)."""
 
@@ -161,12 +182,12 @@ class Controller(ABC):
             t.start()
 
     def _guard(self, target: Callable[[], None]) -> None:
-        """Run a loop; one that dies of an exception is started again after a backoff (0.1 s doubling to
-        5 s, back to 0.1 s once it has run 10 s) and counted as ``thread_restarts``, so a bug that one input
-        triggers costs a moment of that source, not the rest of the show."""
-        delay = RESTART_MIN_S
+        """Run a loop; one that dies of an exception is started again after a :class:`Backoff` and counted
+        as ``thread_restarts``, so a bug that one input triggers costs a moment of that source, not the
+        rest of the show."""
+        backoff = Backoff()
         while not self.stopping.is_set():
-            started = time.monotonic()
+            backoff.started()
             try:
                 target()
                 return  # a loop that returns is done (it saw stopping, or its source ended)
@@ -174,12 +195,10 @@ class Controller(ABC):
                 if self.stopping.is_set():
                     return
                 self.count("thread_restarts")
-                if time.monotonic() - started > RESTART_RESET_S:
-                    delay = RESTART_MIN_S
+                delay = backoff.next()
                 log.exception("controller %s: a loop died; starting it again in %.1f s", self.name, delay)
             if self.stopping.wait(delay):
                 return
-            delay = min(delay * 2, RESTART_MAX_S)
 
     def stop(self, timeout: float = 1.0) -> None:
         self.stopping.set()
@@ -203,6 +222,14 @@ class Controller(ABC):
         if first:
             log.warning("%s: dropped bad input (%s)%s; further ones are only counted", self.name, reason,
                         f": {detail}" if detail else "")
+
+    def add_counts(self, counts: Mapping[str, int], bad: Mapping[str, int], details: Mapping[str, str]) -> None:
+        """Counts made elsewhere (a receive process's batch) added to this controller's; ``details`` holds
+        the first detail per bad reason, for the log."""
+        for what, n in counts.items():
+            self.count(what, n)
+        for reason, n in bad.items():
+            self.count_bad(reason, details.get(reason, ""), n)
 
     def stats(self) -> dict[str, Any]:
         with self._lock:

@@ -187,7 +187,7 @@ def _decode_message(data: bytes, timetag: float | None) -> Message:
         bad = set(tags.decode("latin-1")) - _KNOWN_TAGS
         if bad:
             raise OSCDecodeError(f"unsupported OSC type tags {''.join(sorted(bad))!r}")
-    if tags_start < len(data) and tags and tags.isalpha() and not tags.strip(b"ifd"):
+    if tags_start < len(data) and tags and not tags.strip(b"ifd"):
         # The messages a show sends most (numbers only): unpacked here, five times faster than python-osc's
         # parser, which matters to a receive loop under a flood.  The same values, checks and errors.
         args_start = tags_start + _pad4(len(tags) + 2)

@@ -48,3 +48,14 @@ def test_stop_during_the_backoff_ends_the_thread_at_once(monkeypatch):
     assert wait_for(lambda: c.stats().get("thread_restarts") == 1)
     c.stop(timeout=5.0)
     assert not any(t.is_alive() for t in c._threads) and c.runs == 1
+
+
+def test_backoff_doubles_to_its_ceiling_and_starts_low_again_after_a_long_run():
+    from facerig.control.source import RESTART_MAX_S, RESTART_MIN_S, RESTART_RESET_S, Backoff
+
+    b = Backoff()
+    delays = [b.next() for _ in range(8)]
+    assert delays[0] == RESTART_MIN_S and delays[1] == 2 * RESTART_MIN_S and delays[-1] == RESTART_MAX_S
+    b.started()
+    b._since -= RESTART_RESET_S + 1  # it then ran longer than the reset time before dying again
+    assert b.next() == RESTART_MIN_S
