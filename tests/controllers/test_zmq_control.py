@@ -104,7 +104,7 @@ def test_pull_receives_json_and_msgpack(receive):
         assert ctrl.stats()["bad_by_reason"] == {"multipart": 1, "malformed": 1}
     finally:
         push.close()
-        ctx.term()
+        ctx.destroy(linger=0)
         stop_releases_everything(ctrl)
 
 
@@ -121,7 +121,7 @@ def test_sub_is_subscribed_to_everything():
                         action=lambda: pub.send(b'{"eyes": [-2.0, 0.5]}'))
     finally:
         pub.close()
-        ctx.term()
+        ctx.destroy(linger=0)
         stop_releases_everything(ctrl)
 
 
@@ -189,5 +189,5 @@ def test_a_receive_process_that_dies_binds_its_port_again():
                         action=lambda: push.send(b'{"mouth": [1]}'))
     finally:
         push.close()
-        ctx.term()
+        ctx.destroy(linger=0)
         stop_releases_everything(ctrl)

@@ -63,8 +63,9 @@ def test_a_file_that_is_not_a_key_is_one_clear_error(keys, tmp_path):
 def _handshake(sock, mon) -> str:
     """Wait for the client socket's first handshake result on its monitor (attached before it connected,
     so that no event is missed): OK or FAILED."""
+    deadline = time.monotonic() + HANG_GUARD_S  # a reconnect loop must not keep the wait alive forever
     try:
-        while mon.poll(int(HANG_GUARD_S * 1000)):
+        while time.monotonic() < deadline and mon.poll(int(HANG_GUARD_S * 1000)):
             event = recv_monitor_message(mon)["event"]
             if event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
                 return OK
@@ -91,6 +92,8 @@ def test_control_speaks_curve_and_lets_in_only_listed_clients(keys, receive):
         for who, value in (("plain", 3.0), ("stranger", 2.0), ("desk", 1.0)):
             push = ctx.socket(zmq.PUSH)
             push.setsockopt(zmq.LINGER, 0)
+            # A refused client's pipe is gone once its handshake fails: a plain send would then block for ever.
+            push.setsockopt(zmq.SNDTIMEO, 1000)
             if who == "desk":
                 connect_curve(push, folder / "server.key", folder / "desk.key_secret")
             elif who == "stranger":  # has the server's public key, but is not on the list
@@ -99,8 +102,11 @@ def test_control_speaks_curve_and_lets_in_only_listed_clients(keys, receive):
             handshake = threading.Thread(target=lambda w=who, s=push, m=mon: results.__setitem__(w, _handshake(s, m)))
             push.connect(ctrl.address)
             handshake.start()
-            push.send(json.dumps({"eyes": [value, 0.0]}).encode())
-            handshake.join()
+            try:
+                push.send(json.dumps({"eyes": [value, 0.0]}).encode())
+            except zmq.Again:
+                assert who != "desk", "the listed client could not send"
+            handshake.join(HANG_GUARD_S + 5)
             if who == "desk":
                 assert wait_for(lambda: state.snapshot().targets["eyes"] == (1.0, 0.0))
             push.close()
@@ -108,7 +114,7 @@ def test_control_speaks_curve_and_lets_in_only_listed_clients(keys, receive):
         assert ctrl.stats()["received"] == 1  # the others never got past the handshake
     finally:
         ctrl.stop()
-        ctx.term()
+        ctx.destroy(linger=0)  # closes any socket a failed assertion left open (term alone would wait on it)
 
 
 def test_the_frame_stream_speaks_curve(keys, tmp_path):
@@ -148,11 +154,11 @@ def test_the_frame_stream_speaks_curve(keys, tmp_path):
         t = threading.Thread(target=lambda: result.__setitem__("plain", _handshake(plain, mon)))
         plain.connect(sink.bound_endpoint)
         t.start()
-        t.join()
+        t.join(HANG_GUARD_S + 5)
         assert result == {"plain": FAILED}
     finally:
         stop.set()
         feeder.join()
         plain.close()
-        ctx.term()
+        ctx.destroy(linger=0)
         sink.stop()
