@@ -150,7 +150,7 @@ class MidiController(Controller):
         for port, raw in batch:
             try:
                 messages.append((port, mido.Message.from_bytes(list(raw))))
-            except (ValueError, TypeError) as e:
+            except (ValueError, TypeError, IndexError) as e:  # mido indexes a short message's data: IndexError
                 self.count("received")
                 self._drop("bad_message", f"{bytes(raw[:8]).hex(' ')}: {e}")
         self.handle_messages(messages)

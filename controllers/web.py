@@ -388,7 +388,8 @@ class WebController(Controller):
             return self._refused("not_object", f"expected an object, got {type(msg).__name__}")
         kind = msg.get("type")
         handler = {"set": self._set, "smoothing": self._smoothing, "show": self._show_call, "learn": self._learn,
-                   "learn_cancel": self._learn_cancel, "preview": self._preview}.get(kind)  # type: ignore[arg-type]
+                   "learn_cancel": self._learn_cancel, "preview": self._preview}.get(kind) \
+            if isinstance(kind, str) else None  # a list as the type is unhashable (found by the fuzz campaign)
         if handler is None:
             return self._refused("unknown_type", f"message type {kind!r}")
         try:

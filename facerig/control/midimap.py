@@ -362,12 +362,15 @@ def add_entry(path: str | os.PathLike[str], table: str, entry: Mapping[str, Any]
     path = Path(path)
     if table not in ENTRY_TABLES:
         raise ValueError(f"unknown mapping table {table!r}")
-    if path.exists():
-        text = path.read_text()
-    elif template is not None:
-        text = Path(template).read_text()
-    else:
-        text = ""
+    try:
+        if path.exists():
+            text = path.read_text(encoding="utf-8")
+        elif template is not None:
+            text = Path(template).read_text(encoding="utf-8")
+        else:
+            text = ""
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path if path.exists() else template}: not UTF-8 text") from None
     parsed = _parse(text, path)
     blocks = _blocks(text)
     for t in ENTRY_TABLES:

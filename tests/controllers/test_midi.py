@@ -535,6 +535,14 @@ def test_malformed_messages_from_a_port_are_counted(tmp_path):
     assert ctrl.stats()["bad_by_reason"] == {"bad_message": 2} and targets(state)["mouth"][1] == 4.0
 
 
+def test_short_pitch_bend_and_quarter_frame_from_a_port_are_counted_not_raised(tmp_path):
+    """Found by the fuzz campaign (docs/reliability.md): mido indexes past a short pitch bend's or MTC
+    quarter frame's data with an IndexError, which took the whole batch down with it."""
+    ctrl, state = make(tmp_path, FADERS)
+    ctrl.handle_raw([("p", [0xE0, 0]), ("p", [0xF1]), ("p", [0xB0, 7, 127])])
+    assert ctrl.stats()["bad_by_reason"] == {"bad_message": 2} and targets(state)["mouth"][1] == 4.0
+
+
 def test_hot_plug_a_port_that_vanishes_and_returns_is_reopened():
     names = ["pads"]
     opened = []

@@ -176,6 +176,7 @@ def test_bad_input_is_counted_and_changes_nothing(rig):
         ('{"type": "set", "region": "mouth", "axes": [0, 1], "values": [NaN, 1]}', "not_finite"),
         ({"type": "smoothing", "value": -1}, "bad_smoothing"),
         ({"type": "teleport"}, "unknown_type"),
+        ({"type": ["set"]}, "unknown_type"),  # found by the fuzz campaign: was a TypeError (a 500 here)
         ([1, 2], "not_object"),
         ("{not json", "malformed"),
         ({"type": "show", "call": "__class__"}, "unknown_call"),

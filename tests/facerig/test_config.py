@@ -61,6 +61,9 @@ def test_read_toml_errors_are_one_line(tmp_path):
         read_toml(bad)
     with pytest.raises(ConfigError, match="nope.toml: no such file"):
         read_toml(tmp_path / "nope.toml")
+    bad.write_bytes(b'name = "\xba"\n')  # found by the fuzz campaign: was a UnicodeDecodeError traceback
+    with pytest.raises(ConfigError, match="bad.toml: not UTF-8 text"):
+        read_toml(bad)
 
 
 def test_dump_round_trips():
