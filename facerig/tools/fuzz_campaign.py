@@ -32,7 +32,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 INSTRUMENT = ["facerig", "facerig_controllers", "facerig_plugins"]
 _STAT = re.compile(r"^stat::(\w+):\s+(\d+)", re.M)
