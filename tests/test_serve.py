@@ -211,3 +211,29 @@ def test_a_port_in_use_is_one_clear_line(demo_server):
     errors = [line for line in res.stderr.splitlines() if "error" in line]
     assert len(errors) == 1 and f"127.0.0.1:{osc}" in errors[0] and "--osc" in errors[0], res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_a_stderr_nobody_reads_does_not_stop_the_render(tmp_path):
+    """A status line every frame fills a never-read stderr pipe (shrunk to a page) within seconds; the render goes
+    on (the log output drops lines and counts them, facerig.runtime.logoutput) instead of blocking on it."""
+    from serving import server_status
+
+    config = tmp_path / "serve.toml"
+    config.write_text("status_interval_s = 0.02\n")
+    proc, osc, pub = start_server(demo_head_path(), "--config", str(config), "--size", "128x128", "--fps", "60")
+    try:
+        import fcntl
+
+        fcntl.fcntl(proc.stderr.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), 4096)  # one page: full at once
+        assert tap(pub, "frame", frames=1, timeout=HANG_GUARD_S).frames == 1
+        deadline = time.monotonic() + HANG_GUARD_S
+        first = server_status(osc)["frames"]
+        # a line a frame: the pipe (~50 lines) and the log queue (256) are full long before 600 frames
+        while time.monotonic() < deadline and server_status(osc)["frames"] < first + 600:
+            time.sleep(0.5)
+        assert server_status(osc)["frames"] >= first + 600
+        assert tap(pub, "frame", frames=10, timeout=HANG_GUARD_S).frames == 10
+    finally:
+        code, err = stop_server(proc)
+    assert code == 0 and "Traceback" not in err
+    assert "log line(s) dropped: the log output (stderr) was not being read" in err

@@ -46,18 +46,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
-                        format="facerig: %(message)s" if not args.verbose else "%(asctime)s %(name)s: %(message)s")
     if args.command is None:
         parser.print_help()
         return 2
+    # Log records go through a bounded queue to one writer thread: a stderr nobody reads must not block
+    # the render loop (facerig.runtime.logoutput).  Where logging is already set up (an embedding
+    # program, pytest), it is left alone, as logging.basicConfig would.
+    output = None
+    if not logging.getLogger().handlers:
+        from facerig.runtime.logoutput import LogOutput
+
+        output = LogOutput(sys.stderr, logging.DEBUG if args.verbose else logging.INFO,
+                           "facerig: %(message)s" if not args.verbose else "%(asctime)s %(name)s: %(message)s").start()
     try:
         return _module(args.command).run(args)
     except FacerigError as exc:
+        if output is not None:
+            output.stop()  # what was logged before comes before the error line
+            output = None
         print(f"facerig {args.command}: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130
+    finally:
+        if output is not None:
+            output.stop()
 
 
 if __name__ == "__main__":
