@@ -242,9 +242,11 @@ def grid_for(model: RegionModel, model_dir: Path | None, compositor: Compositor,
         if bar is not None:
             bar.close()
     if path is not None and key is not None:
+        from safetensors import SafetensorError  # how safetensors reports a failed write (a full disk)
+
         try:
             grid.save(path, key)
-        except OSError as exc:  # a read-only home still serves, it just rebuilds next time
+        except (OSError, SafetensorError) as exc:  # a read-only or full home still serves, it rebuilds next time
             log.warning("could not cache the %s grid at %s (%s)", name, path, exc)
     return grid, time.perf_counter() - t0, False
 
