@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 from facerig.demo.clip import make_face_video  # noqa: F401  (re-exported: the package makes the clip)
 from facerig.runtime.netutil import free_port  # noqa: F401  (re-exported: tests import it from here)
 
@@ -73,3 +75,28 @@ def list_sink(topology, queue_size: int = 8):
     sink = ListSink("mem", topology, queue_size=queue_size)
     sink.start()
     return sink
+
+
+@contextlib.contextmanager
+def read_only_folder(folder):
+    """``folder`` made unwritable for the duration: chmod 555, or for root (who ignores modes) the immutable
+    attribute (``chattr +i``, ext4 and most local file systems); skips with the reason where neither holds."""
+    import os
+    import subprocess
+
+    import pytest
+
+    if os.geteuid() != 0:
+        folder.chmod(0o555)
+        try:
+            yield
+        finally:
+            folder.chmod(0o755)
+        return
+    res = subprocess.run(["chattr", "+i", str(folder)], capture_output=True, text=True)
+    if res.returncode != 0:
+        pytest.skip(f"root ignores folder modes, and chattr +i failed here: {res.stderr.strip() or res.returncode}")
+    try:
+        yield
+    finally:
+        subprocess.run(["chattr", "-i", str(folder)], check=True)

@@ -123,6 +123,7 @@ class Show:
         self._reload_error: str | None = None
         self._reloads = 0
         self._save_error: str | None = None
+        self._unsaved: dict[str, dict[str, tuple[float, ...]]] = {}  # presets whose save failed: kept in memory
         self._face = {r: np.zeros(d) for r, d in self._dims.items()}  # the newest snapshot's targets
         self._voices: list[Voice] = []
         self._last_now: float | None = None
@@ -507,6 +508,7 @@ class Show:
                 "reload_error": self._reload_error,
                 "reloads": self._reloads,
                 "save_error": self._save_error,
+                "unsaved_presets": sorted(self._unsaved),  # recallable, but only until the server stops
                 "clip_errors": dict(self._clip_errors),
                 "timecode": self._tc,
                 "errors": dict(self._counts),
@@ -562,10 +564,11 @@ class Show:
             return
         loaded = self._read_clips(new, self._loaded())
         with self._lock:
+            # presets saved but not yet written, or that could not be written, stay recallable
+            for name, values in [*self._unsaved.items(), *self._saves]:
+                new = new.with_preset(name, values)
             self._file = new
             self._clips, self._clip_errors, self._clip_keys = loaded.clips, loaded.errors, loaded.keys
-            for name, values in self._saves:  # presets saved but not yet written stay recallable
-                new = new.with_preset(name, values)
             if self._standby is not None and new.cue(self._standby) is None:
                 later = [c.key for c in new.cues if c.key > self._standby]
                 self._standby = later[0] if later else None
@@ -618,11 +621,13 @@ class Show:
                 with self._lock:
                     self._save_error = msg
                     self._counts["save_errors"] += 1
+                    self._unsaved[name] = values
                 continue
             log.info("show: preset %s saved to %s", name, self.path)
             with self._lock:
                 self._save_error = None
                 self._counts["presets_saved"] += 1
+                self._unsaved.pop(name, None)
         self._file_sig = _signature(self.path)
         self._reload()
 

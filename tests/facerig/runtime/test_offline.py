@@ -417,16 +417,13 @@ def test_an_unwritable_output_fails_before_anything_is_made(tmp_path):
     assert not (tmp_path / "new").exists()  # and are not made by the check
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
 def test_a_read_only_folder(tmp_path):
+    from helpers import read_only_folder
+
     ro = tmp_path / "ro"
     ro.mkdir()
-    ro.chmod(0o500)
-    try:
-        with pytest.raises(RenderError, match="not writable"):
-            check_output(parse_output(str(ro / "x.mp4")))
-    finally:
-        ro.chmod(0o700)
+    with read_only_folder(ro), pytest.raises(RenderError, match="not writable"):
+        check_output(parse_output(str(ro / "x.mp4")))
 
 
 def cli(*args: str) -> int:

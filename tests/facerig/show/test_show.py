@@ -439,20 +439,46 @@ def test_a_takes_folder_that_cannot_be_written_is_counted_and_the_show_goes_on(t
         rig.close()
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
 def test_a_read_only_takes_folder(tmp_path):
+    from helpers import read_only_folder
+
     folder = make_folder(tmp_path)
     (folder / "takes").mkdir()
-    (folder / "takes").chmod(0o555)
-    rig = Rig(folder)
-    try:
-        rig.show.record_start("ro")
-        rig.frames(3)
-        assert wait_for(lambda: rig.show.status()["recording"]["failed"] == 3)
-        assert "Permission denied" in rig.show.status()["recording"]["error"]
-    finally:
-        rig.close()
-        (folder / "takes").chmod(0o755)
+    with read_only_folder(folder / "takes"):
+        rig = Rig(folder)
+        try:
+            rig.show.record_start("ro")
+            rig.frames(3)
+            assert wait_for(lambda: rig.show.status()["recording"]["failed"] == 3)
+            error = rig.show.status()["recording"]["error"]
+            assert "Permission denied" in error or "Operation not permitted" in error, error
+            assert rig.show.status()["recording"]["written"] == 0
+        finally:
+            rig.close()
+
+
+def test_a_read_only_show_folder_keeps_a_saved_preset_recallable_and_says_why_it_is_not_saved(tmp_path):
+    from helpers import read_only_folder
+
+    folder = make_folder(tmp_path)
+    before = (folder / "show.toml").read_text()
+    with read_only_folder(folder):
+        rig = Rig(folder)
+        try:
+            rig.send("mouth", 2.25, 1.0)
+            rig.frames(1)
+            rig.show.preset_save("grin")
+            assert wait_for(lambda: rig.show.status()["errors"].get("save_errors", 0) == 1)
+            assert "preset grin: cannot save to" in rig.show.status()["save_error"]
+            assert rig.show.status()["unsaved_presets"] == ["grin"]
+            rig.send("mouth", 0.0, 0.0)
+            rig.frames(1)
+            rig.show.preset_recall("grin", 0.0)  # the show goes on: the preset is recallable all the same
+            rig.frames(2)
+            assert rig.targets()["mouth"] == (2.25, 1.0)
+        finally:
+            rig.close()
+    assert (folder / "show.toml").read_text() == before
 
 
 def test_a_full_disk_loses_the_frames_it_cannot_hold_and_no_line_is_left_half_written(tmp_path):
