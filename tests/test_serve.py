@@ -237,3 +237,28 @@ def test_a_stderr_nobody_reads_does_not_stop_the_render(tmp_path):
         code, err = stop_server(proc)
     assert code == 0 and "Traceback" not in err
     assert "log line(s) dropped: the log output (stderr) was not being read" in err
+
+
+def _one_error_line(extra: list[str], env: dict[str, str] | None = None, cwd=None) -> str:
+    res = subprocess.run(
+        [sys.executable, "-m", "facerig", "serve", "--osc", "127.0.0.1:0", "--zmq-out", "none", "--zmq-in", "none",
+         "--zmq-pull", "none", "--web", "none", "--vmc", "none", "--midi", "none", "--show", "none", "--frames", "1",
+         *extra], capture_output=True, text=True, timeout=HANG_GUARD_S, env=env, cwd=cwd)
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    errors = [line for line in res.stderr.splitlines() if "error" in line]
+    assert len(errors) == 1, res.stderr
+    return errors[0]
+
+
+def test_no_gl_device_is_one_clear_line_that_says_what_to_install(tmp_path):
+    """EGL through glvnd with no vendor library to load: as on a machine without Mesa's EGL."""
+    line = _one_error_line([], env={**os.environ, "__EGL_VENDOR_LIBRARY_DIRS": str(tmp_path / "none")})
+    assert "no headless OpenGL via EGL" in line and "apt-get install" in line
+
+
+@pytest.mark.parametrize("flag", ["--osc", "--zmq-out", "--web"])
+def test_an_address_this_machine_does_not_have_is_one_clear_line(flag):
+    """10.255.255.1 is not one of this machine's addresses (a lost interface, a config from another host)."""
+    where = "tcp://10.255.255.1:5555" if flag == "--zmq-out" else "10.255.255.1:9000"
+    line = _one_error_line([flag, where])
+    assert "Cannot assign requested address" in line and flag in line, line
