@@ -91,7 +91,8 @@ class CaptureController(Controller):
                              if r in dims})
         self.calibration = Calibration.default()
         self._settings = {k: o[k] for k in ("intensity_every", "iterations", "samples", "intensity_size", "fov_y_deg", "max_size", "torch_threads",
-                                            "zbuffer_size", "encoder", "nice") if k in o}
+                                            "zbuffer_size", "encoder", "nice", "curve_server_key", "curve_client_key")
+                          if k in o}
         self._settings["mode"] = self.mode
         self._loop_video = bool(o.get("loop", False))
         self._mp = multiprocessing.get_context("spawn")

@@ -69,6 +69,9 @@ class LiveOptions:
     # the capture process's niceness (os.nice): on a machine with as many busy threads as cores the render
     # loop should win, and the capture take what is left (its rate drops first, not the frame rate)
     nice: int = 5
+    # a ZeroMQ frame stream that speaks CURVE: its server's public key file and this client's secret key file
+    curve_server_key: str = ""
+    curve_client_key: str = ""
 
     def validate(self) -> None:
         if self.mode not in MODES:
@@ -501,7 +504,8 @@ def run_worker(source: str, head_dir: str, settings: dict[str, Any], loop: bool,
     except Exception as exc:  # noqa: BLE001 - the parent logs it and keeps the show going
         _put_newest(results, ("error", f"{type(exc).__name__}: {exc}"))
         return
-    reader = open_source(source, loop=loop, max_size=options.max_size)
+    curve = (options.curve_server_key, options.curve_client_key) if options.curve_server_key else None
+    reader = open_source(source, loop=loop, max_size=options.max_size, curve=curve)
     thread = threading.Thread(target=reader.run, args=(stop,), name="facerig-capture-reader", daemon=True)
     thread.start()
     # Two stages, each on the newest input it can get: FaceMesh (native code, without the GIL) on its own

@@ -230,6 +230,10 @@ class ZMQFrameSource(FrameSource):
 
     kind = "zmq"
 
+    def __init__(self, target: str, max_size: int = 640, curve: tuple[str, str] | None = None) -> None:
+        super().__init__(target, max_size)
+        self.curve = curve  # (the stream's server.key, this client's NAME.key_secret): CURVE on
+
     def _loop(self, stop: Any) -> None:
         import zmq
 
@@ -241,6 +245,10 @@ class ZMQFrameSource(FrameSource):
             sock.setsockopt(zmq.RCVHWM, 2)
             sock.setsockopt(zmq.LINGER, 0)
             sock.setsockopt(zmq.SUBSCRIBE, wire.FRAME)
+            if self.curve is not None:
+                from facerig.wire.curve import connect_curve
+
+                connect_curve(sock, *self.curve)
             sock.connect(self.target)
             self.state = "connected"
             while not stop.is_set():
@@ -275,11 +283,13 @@ class ZMQFrameSource(FrameSource):
             sock.close(0)
 
 
-def open_source(target: str, loop: bool = False, max_size: int = 640) -> FrameSource:
+def open_source(target: str, loop: bool = False, max_size: int = 640,
+                curve: tuple[str, str] | None = None) -> FrameSource:
     """The source ``target`` names: ``tcp://``/``ipc://`` a ZeroMQ stream, ``/dev/...`` or a number a
-    camera, anything else a video file."""
+    camera, anything else a video file.  ``curve`` (server key file, client secret key file) makes a ZeroMQ
+    stream's connection a CURVE client's."""
     if target.startswith(("tcp://", "ipc://", "inproc://")):
-        return ZMQFrameSource(target, max_size)
+        return ZMQFrameSource(target, max_size, curve)
     if target.isdigit() or target.startswith("/dev/"):
         return CameraSource(target, max_size)
     return VideoFileSource(target, loop=loop, max_size=max_size)

@@ -237,10 +237,20 @@ class CaptureOptions:
     # model, else the full one), "distilled" (required), "full" (the region models' own, as facerig encode)
     encoder: str = "auto"
     nice: int = 5  # the capture process's niceness: when the cores are busy the render loop wins, not the capture
+    # A ZeroMQ frame stream as the source (another facerig's --zmq-out) that speaks CURVE: its server's public
+    # key (server.key from its facerig keys DIR) and this client's secret key (NAME.key_secret); both or neither.
+    curve_server_key: str = ""
+    curve_client_key: str = ""
 
     def validate(self) -> None:
         if self.mode not in ("encoder", "landmarks"):
             raise ValueError("mode: must be encoder or landmarks")
+        if bool(self.curve_server_key) != bool(self.curve_client_key):
+            raise ValueError("curve_server_key, curve_client_key: give both (the stream's server.key and this "
+                             "client's NAME.key_secret) or neither")
+        for name in ("curve_server_key", "curve_client_key"):
+            if getattr(self, name) and not Path(getattr(self, name)).is_file():
+                raise ValueError(f"{name}: {getattr(self, name)} is not a file (make keys with facerig keys DIR)")
         if self.encoder not in ("auto", "distilled", "full"):
             raise ValueError("encoder: must be auto, distilled or full")
         if not 0 <= self.nice <= 19:

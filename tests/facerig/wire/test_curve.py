@@ -162,3 +162,56 @@ def test_the_frame_stream_speaks_curve(keys, tmp_path):
         plain.close()
         ctx.destroy(linger=0)
         sink.stop()
+
+
+def test_the_capture_source_reads_a_curve_stream_only_with_the_keys(keys):
+    """``[capture] curve_server_key`` / ``curve_client_key``: facerig's capture reading another facerig's
+    CURVE frame stream (``--capture tcp://...``); without the keys it gets no frame."""
+    from facerig.capture.sources import open_source
+    from facerig.sinks.base import Frame, Topology
+    from facerig.sinks.zmq_pub import ZMQPubSink
+
+    folder, _ = keys
+    sink = ZMQPubSink("tcp://127.0.0.1:0", Topology(np.array([[0, 1, 2]], np.int32), np.zeros((3, 2), np.float32)),
+                      options={"curve_secret_key": str(folder / "server.key_secret")})
+    sink.start()
+    stop = threading.Event()
+
+    def feed() -> None:
+        seq = 0
+        while not stop.is_set():
+            sink.put(Frame(seq, time.time(), np.full((8, 8, 3), 200, np.uint8), np.zeros((3, 3), np.float32), {}, seq,
+                           time.time()))
+            seq += 1
+            stop.wait(0.01)
+
+    sources = {"keys": open_source(sink.bound_endpoint, curve=(str(folder / "server.key"),
+                                                                str(folder / "desk.key_secret"))),
+               "none": open_source(sink.bound_endpoint)}
+    threads = [threading.Thread(target=feed, daemon=True)] + [
+        threading.Thread(target=s.run, args=(stop,), daemon=True) for s in sources.values()]
+    for t in threads:
+        t.start()
+    try:
+        assert wait_for(lambda: sources["keys"].stats()["frames"] >= 3)
+        item = sources["keys"].newest()
+        assert item is not None and item.rgb.shape == (8, 8, 3) and int(item.rgb[0, 0, 0]) == 200
+        time.sleep(0.5)  # what the plain source would have had by now: nothing
+        assert sources["none"].stats()["frames"] == 0
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(HANG_GUARD_S)
+        sink.stop()
+
+
+def test_capture_curve_keys_come_in_pairs_of_real_files(keys, tmp_path):
+    from facerig.runtime.config import CaptureOptions
+
+    folder, _ = keys
+    with pytest.raises(ValueError, match="give both"):
+        CaptureOptions(curve_server_key=str(folder / "server.key")).validate()
+    with pytest.raises(ValueError, match="curve_client_key: .* is not a file"):
+        CaptureOptions(curve_server_key=str(folder / "server.key"), curve_client_key=str(tmp_path / "no")).validate()
+    CaptureOptions(curve_server_key=str(folder / "server.key"),
+                   curve_client_key=str(folder / "desk.key_secret")).validate()
