@@ -31,7 +31,27 @@ from pathlib import Path
 from typing import Any
 
 
-def _flood(osc_port: int, pull: str, n_osc: int, osc_rate: float, n_zmq: int, zmq_rate: float,
+def _good_datagrams(kind: str) -> tuple[list[bytes], bytes]:
+    """64 good datagrams for the UDP input ``kind`` (osc, vmc, livelink), and one of the right shape with
+    values of the wrong type."""
+    import math
+
+    from facerig.wire import livelink, osc
+
+    if kind == "vmc":
+        good = [osc.encode_bundle([osc.encode_message("/VMC/Ext/Blend/Val", ["JawOpen", 0.5 + 0.5 * math.sin(i / 9)]),
+                                   osc.encode_message("/VMC/Ext/Blend/Val", ["EyeBlink_L", 0.5 + 0.5 * math.cos(i / 7)]),
+                                   osc.encode_message("/VMC/Ext/Blend/Apply", [])], None) for i in range(64)]
+        return good, osc.encode_message("/VMC/Ext/Blend/Val", [1, "x"])
+    if kind == "livelink":
+        good = [livelink.encode([0.5 + 0.5 * math.sin(i / 9 + k) for k in range(61)], subject="flood", frame=i)
+                for i in range(64)]
+        return good, good[0][:-7] + b"\xff" * 7
+    good = [osc.encode_message("/facerig/eyes/xy", [3 * math.sin(i / 50), 3 * math.cos(i / 70)]) for i in range(64)]
+    return good, osc.encode_message("/facerig/eyes/xy", ["not", "numbers"])
+
+
+def _flood(udp_kind: str, udp_port: int, pull: str, n_osc: int, osc_rate: float, n_zmq: int, zmq_rate: float,
            out: Any) -> None:
     """The sender process: both floods at once, paced in batches; puts its own counts on ``out``."""
     import math
@@ -40,10 +60,10 @@ def _flood(osc_port: int, pull: str, n_osc: int, osc_rate: float, n_zmq: int, zm
 
     import zmq
 
-    from facerig.wire import control, osc
+    from facerig.wire import control
 
     rng = random.Random(1)
-    good = [osc.encode_message("/facerig/eyes/xy", [3 * math.sin(i / 50), 3 * math.cos(i / 70)]) for i in range(64)]
+    good, wrong_types = _good_datagrams(udp_kind)
 
     def bad(i: int) -> bytes:
         g = bytearray(good[i % len(good)])
@@ -51,7 +71,7 @@ def _flood(osc_port: int, pull: str, n_osc: int, osc_rate: float, n_zmq: int, zm
         if kind == 0:
             return bytes(g[: rng.randrange(1, len(g))])  # cut short
         if kind == 1:
-            return osc.encode_message("/facerig/eyes/xy", ["not", "numbers"])  # wrong types
+            return wrong_types
         g[rng.randrange(len(g))] ^= 0xFF  # a byte flipped
         return bytes(g)
 
@@ -94,7 +114,7 @@ def _flood(osc_port: int, pull: str, n_osc: int, osc_rate: float, n_zmq: int, zm
             time.sleep(delay)
         for data in osc_data[start:start + batch]:
             try:
-                udp.sendto(data, ("127.0.0.1", osc_port))
+                udp.sendto(data, ("127.0.0.1", udp_port))
                 sent["osc"] += 1
             except OSError:
                 sent["osc_errors"] += 1
@@ -127,16 +147,19 @@ class _Frames(threading.Thread):
 
 
 def campaign(head: Path | None, n_osc: int, osc_rate: float, n_zmq: int, zmq_rate: float,
-             quiet_s: float) -> dict[str, Any]:
+             quiet_s: float, udp: str = "osc") -> dict[str, Any]:
     from facerig.errors import FacerigError
     from facerig.tools.send import send
     from facerig.tools.serving import free_port, stop_server, wait_until_up
     from facerig.tools.serving import status as server_status
 
     osc_port, pub, pull = free_port(), f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    udp_port = osc_port if udp == "osc" else free_port()
     cmd = [sys.executable, "-m", "facerig", "serve", "--osc", f"127.0.0.1:{osc_port}", "--zmq-out", pub,
-           "--zmq-in", "none", "--zmq-pull", pull, "--web", "none", "--vmc", "none", "--midi", "none",
-           "--show", "none"]
+           "--zmq-in", "none", "--zmq-pull", pull, "--web", "none", "--midi", "none", "--show", "none",
+           "--vmc", f"127.0.0.1:{udp_port}" if udp == "vmc" else "none"]
+    if udp == "livelink":
+        cmd += ["--livelink", f"127.0.0.1:{udp_port}"]
     if head is not None:
         cmd += ["--head", str(head)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -171,7 +194,7 @@ def campaign(head: Path | None, n_osc: int, osc_rate: float, n_zmq: int, zmq_rat
         time.sleep(quiet_s)
         q: Any = multiprocessing.get_context("spawn").Queue()
         sender = multiprocessing.get_context("spawn").Process(
-            target=_flood, args=(osc_port, pull, n_osc, osc_rate, n_zmq, zmq_rate, q))
+            target=_flood, args=(udp, udp_port, pull, n_osc, osc_rate, n_zmq, zmq_rate, q))
         t_flood = time.monotonic()
         sender.start()
         sent = q.get(timeout=600)
@@ -191,12 +214,15 @@ def campaign(head: Path | None, n_osc: int, osc_rate: float, n_zmq: int, zmq_rat
     def src(st: dict[str, Any], name: str) -> dict[str, Any]:
         return (st.get("sources") or {}).get(name) or {}
 
-    o0, o1 = src(st_before, "osc"), src(st_after, "osc")
+    o0, o1 = src(st_before, udp), src(st_after, udp)
+    # the pings and the first status request arrive on OSC: counted with the flood only when it is OSC's
+    others = len(pings) + 1 if udp == "osc" else 0
     z0, z1 = src(st_before, "zmq_pull"), src(st_after, "zmq_pull")
     during = [p for p in pings if t_flood <= p[0] < t_end]
     answered = [p[1] for p in during if p[1] is not None]
     received = o1.get("received", 0) - o0.get("received", 0)
     r = {
+        "udp_input": udp,
         "osc": {"datagrams": n_osc, "rate": osc_rate}, "zmq": {"messages": n_zmq, "rate": zmq_rate}, "sent": sent,
         "fps_before": frames.fps(t_quiet, t_flood), "fps_during": frames.fps(t_flood, t_end),
         "fps_after": frames.fps(t_end, t_after), "flood_seconds": round(t_end - t_flood, 2),
@@ -205,9 +231,9 @@ def campaign(head: Path | None, n_osc: int, osc_rate: float, n_zmq: int, zmq_rat
         "ping_ms_max": round(max(answered), 1) if answered else None,
         # received (a difference of two status snapshots, each refreshed 10 times a second and so without
         # its own request) includes the pings and the first status request: flood + those = received + drops
-        "osc_other_requests": len(pings) + 1, "osc_received_total": received,
-        "osc_received": received - len(pings) - 1,
-        "osc_kernel_dropped_by_count": max(0, sent["osc"] - (received - len(pings) - 1)),
+        "osc_other_requests": others, "osc_received_total": received,
+        "osc_received": received - others,
+        "osc_kernel_dropped_by_count": max(0, sent["osc"] - (received - others)),
         "osc_kernel_dropped_reported": o1.get("kernel_dropped", 0) - o0.get("kernel_dropped", 0),
         "osc_bad_by_reason": {k: v - (o0.get("bad_by_reason") or {}).get(k, 0)
                               for k, v in (o1.get("bad_by_reason") or {}).items()},
@@ -227,9 +253,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--zmq", type=int, default=10_000)
     p.add_argument("--zmq-rate", type=float, default=2_000.0)
     p.add_argument("--quiet-s", type=float, default=10.0)
+    p.add_argument("--udp", choices=["osc", "vmc", "livelink"], default="osc",
+                   help="which UDP input the datagram flood goes to (default osc; the osc_* fields then count it)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
-    r = campaign(args.head, args.osc, args.osc_rate, args.zmq, args.zmq_rate, args.quiet_s)
+    r = campaign(args.head, args.osc, args.osc_rate, args.zmq, args.zmq_rate, args.quiet_s, args.udp)
     if args.json:
         args.json.write_text(json.dumps(r, indent=1) + "\n")
     print(json.dumps(r, indent=1))

@@ -141,20 +141,28 @@ def _vmc_seeds() -> list[bytes]:
             osc.encode_message("/VMC/Ext/OK", [1]), osc.encode_message("/VMC/Ext/T", [1.5])]
 
 
-def _vmc_controller(scratch: Path) -> OneInput:
-    from facerig.control.source import ControllerContext
-    from facerig.wire.arkit_map import default_mapping
-    from facerig_controllers.vmc import VMCController
+def _avatar_controller(which: str) -> Callable[[Path], OneInput]:
+    """The VMC or Live Link controller (``facerig_controllers.vmc`` / ``.livelink``) with the default mapping."""
 
-    state = _state()
-    ctrl = VMCController("127.0.0.1:0", ControllerContext(state), {"arkit_mapping": default_mapping(DIMS)})
+    def make(scratch: Path) -> OneInput:
+        import importlib
 
-    def one(data: bytes) -> None:
-        ctrl.handle_packet(data)
-        _check_state(state)
-        _check_controller(ctrl)
+        from facerig.control.source import ControllerContext
+        from facerig.wire.arkit_map import default_mapping
 
-    return one
+        cls = getattr(importlib.import_module(f"facerig_controllers.{which}"),
+                      {"vmc": "VMCController", "livelink": "LiveLinkController"}[which])
+        state = _state()
+        ctrl = cls("127.0.0.1:0", ControllerContext(state), {"arkit_mapping": default_mapping(DIMS)})
+
+        def one(data: bytes) -> None:
+            ctrl.handle_packet(data)
+            _check_state(state)
+            _check_controller(ctrl)
+
+        return one
+
+    return make
 
 
 # -- Live Link Face --------------------------------------------------------------------------------------------
@@ -175,22 +183,6 @@ def _livelink(scratch: Path) -> OneInput:
             return
         if packet.values is not None and packet.values.shape != (61,):
             raise Finding(f"values of shape {packet.values.shape}")
-
-    return one
-
-
-def _livelink_controller(scratch: Path) -> OneInput:
-    from facerig.control.source import ControllerContext
-    from facerig.wire.arkit_map import default_mapping
-    from facerig_controllers.livelink import LiveLinkController
-
-    state = _state()
-    ctrl = LiveLinkController("127.0.0.1:0", ControllerContext(state), {"arkit_mapping": default_mapping(DIMS)})
-
-    def one(data: bytes) -> None:
-        ctrl.handle_packet(data)
-        _check_state(state)
-        _check_controller(ctrl)
 
     return one
 
@@ -477,9 +469,9 @@ TARGETS: dict[str, Target] = {t.name: t for t in (
     Target("osc_stream", "OSC over TCP: SLIP and length-prefix framing", _osc_stream, _osc_stream_seeds),
     Target("osc_controller", "the OSC controller's handle_packet (routing, replies, state)", _osc_controller,
            _osc_seeds),
-    Target("vmc", "the VMC controller's handle_packet", _vmc_controller, _vmc_seeds),
+    Target("vmc", "the VMC controller's handle_packet", _avatar_controller("vmc"), _vmc_seeds),
     Target("livelink", "Live Link Face packets (facerig.wire.livelink.decode)", _livelink, _livelink_seeds),
-    Target("livelink_controller", "the Live Link controller's handle_packet", _livelink_controller,
+    Target("livelink_controller", "the Live Link controller's handle_packet", _avatar_controller("livelink"),
            _livelink_seeds),
     Target("zmq_control", "ZeroMQ control messages, JSON and msgpack", _zmq_control, _zmq_control_seeds),
     Target("stream", "frame-stream messages (facerig.wire.stream.decode)", _stream, _stream_seeds),

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from facerig.errors import FacerigError
 from facerig.head import load_head
 from facerig.show.showfile import parse_show_text
+from facerig.tools import fuzz_targets
 from facerig.wire.track import read_track
 
 FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None,
@@ -21,16 +22,7 @@ FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None
 DIMS = {"eyes": 2, "mouth": 2}
 _chars = st.characters(blacklist_categories=("Cs",))
 
-SHOW = '''[presets.smile]
-mouth = [2.0, 1.0]
-[clips.talk]
-file = "clips/talk.jsonl"
-loop = true
-[[cues]]
-number = "1"
-preset = "smile"
-fade = 0.5
-'''
+SHOW = fuzz_targets.SHOW.decode()  # the campaign's seed: one show file for both
 
 
 def _damaged(text: str) -> st.SearchStrategy[str]:
