@@ -84,7 +84,7 @@ class UDPInput(Controller):
         assert sock is not None
         while not self.stopping.is_set():
             try:
-                data = sock.recv(MAX_DATAGRAM)
+                data, _peer = self.recv_datagram(sock, MAX_DATAGRAM)  # reads the kernel's drop count too
             except TimeoutError:
                 continue
             except OSError as e:

@@ -171,3 +171,32 @@ def test_bad_live_link_packets_are_counted_by_reason():
     assert state.snapshot().applied == 0
     assert ctrl.stats()["bad_by_reason"] == {"wrong_length": 2, "wrong_version": 1, "not_finite": 1,
                                              "other_subject": 1}
+
+
+@pytest.mark.skipif(__import__("facerig.control.source", fromlist=["x"]).SO_RXQ_OVFL is None,
+                    reason="SO_RXQ_OVFL is Linux's")
+@pytest.mark.parametrize("cls", [VMCController, LiveLinkController])
+def test_datagrams_the_kernel_dropped_are_counted_by_the_receive_loop(cls):
+    """Its own loop reads the kernel's drop count (it read none before: ``kernel_dropped`` said 0 however
+    many a flood cost): received + kernel_dropped = sent."""
+    import threading
+
+    ctrl, _ = make(cls, rcvbuf=4096)
+    ctrl._open()
+    packet = livelink.encode(np.zeros(61, np.float32), subject="x") if cls is LiveLinkController else m("/VMC/Ext/OK", 1)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    loop = threading.Thread(target=ctrl._run, daemon=True)
+    try:
+        for _ in range(500):  # far more than a 4 KiB buffer holds: nobody reads yet
+            tx.sendto(packet, ctrl.address)
+        loop.start()
+        assert wait_for(lambda: ctrl.stats().get("received", 0) > 0)
+        tx.sendto(packet, ctrl.address)  # carries the count of those dropped before it, once the rest are read
+        assert wait_for(lambda: ctrl.stats().get("received", 0) + ctrl.stats()["kernel_dropped"] == 501), ctrl.stats()
+        assert ctrl.stats()["kernel_dropped"] > 0
+    finally:
+        ctrl.stopping.set()
+        ctrl._wake()
+        loop.join(5)
+        ctrl._close()
+        tx.close()
