@@ -18,7 +18,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 from facerig import ControlEvent, Controller, ControllerContext
+from facerig.control.receive import ReceiveOptions
 from facerig.control.state import HEAD
+from facerig.errors import FacerigError
 from facerig.wire.arkit_map import ArkitMapping, default_mapping
 
 log = logging.getLogger(__name__)
@@ -41,7 +43,11 @@ class UDPInput(Controller):
         mapping = self.options.get("arkit_mapping")
         self.mapping: ArkitMapping = mapping if mapping is not None else default_mapping(context.target.region_dims)
         self.rcvbuf = int(self.options.get("rcvbuf", 1 << 20))
+        # "process" (default): datagrams are handled in a receive process (controllers.avatar_receive)
+        self.receiving = ReceiveOptions.from_options(self.options)
         self._sock: socket.socket | None = None
+        self._receiver: Any = None  # facerig.control.receive.ReceiveProcess
+        self._child_state: dict[str, Any] = {}  # the receive process's newest state_stats()
         if not self.mapping.input_regions:
             log.warning("%s: the head's ARKit mapping drives no region (%s); only the head pose moves",
                         self.name, self.mapping.source or "empty")
@@ -57,6 +63,13 @@ class UDPInput(Controller):
     # -- for subclasses --------------------------------------------------------------------------------
     def handle_packet(self, data: bytes, now: float | None = None) -> None:
         raise NotImplementedError
+
+    def state_stats(self) -> dict[str, Any]:
+        """What the protocol knows beyond its counters (JSON values), for ``/facerig/status``."""
+        return {}
+
+    def stats(self) -> dict[str, Any]:
+        return {**super().stats(), **(self._child_state if self.receiving.process else self.state_stats())}
 
     def emit_face(self, coefficients: np.ndarray | None, head: Sequence[float] | None,
                   received: float | None = None, t: float | None = None) -> None:
@@ -76,10 +89,39 @@ class UDPInput(Controller):
         host, port, family, sockaddr = self._resolve_udp()
         sock = self._bind_udp(host, port, family, sockaddr, self.rcvbuf, POLL_S)
         self._sock = sock
-        log.info("%s: listening on %s:%d (UDP); ARKit mapping: %s", self.name, host, sock.getsockname()[1],
-                 self.mapping.source)
+        if self.receiving.process:
+            from facerig.control.receive import ReceiveProcess
+
+            from .avatar_receive import AvatarSettings, run
+
+            plain = {k: v for k, v in self.options.items() if k not in ("arkit_mapping",)}
+            settings = AvatarSettings(type(self).__module__, type(self).__name__, self.endpoint,
+                                      {**plain, "arkit_mapping": self.mapping}, dict(self.context.target.region_dims),
+                                      self.receiving, self._kernel_drops is not None)
+            self._receiver = ReceiveProcess(self.name, run, (sock, settings))
+            try:
+                self._receiver.start()
+            except FacerigError:
+                self._receiver = None
+                self._close()
+                raise
+        log.info("%s: listening on %s:%d (UDP%s); ARKit mapping: %s", self.name, host, sock.getsockname()[1],
+                 " in a receive process" if self._receiver else "", self.mapping.source)
+
+    def apply_batch(self, batch: Any) -> None:
+        """One batch of the receive process: its counts, its state fields, its merged values as events."""
+        self.add_counts(batch.counts, batch.bad, batch.details)
+        if batch.kernel_dropped is not None:
+            self._kernel_drops = batch.kernel_dropped
+        self._child_state.update(batch.info)
+        for item in batch.items:
+            if item[0] == "axes":
+                self.emit(ControlEvent(self.source, item[1], received=item[2]))
 
     def _run(self) -> None:
+        if self._receiver is not None:
+            self._receiver.run(self.stopping, self.apply_batch, self.count, POLL_S)
+            return
         sock = self._sock
         assert sock is not None
         while not self.stopping.is_set():
@@ -110,5 +152,8 @@ class UDPInput(Controller):
             pass
 
     def _close(self) -> None:
+        if self._receiver is not None:
+            self._receiver.stop()
+            self._receiver = None
         if self._sock is not None:
             self._sock.close()

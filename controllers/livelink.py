@@ -39,8 +39,8 @@ class LiveLinkController(UDPInput):
         self.last_subject: str | None = None
         self.last_frame: int | None = None
 
-    def stats(self) -> dict[str, Any]:
-        return {**super().stats(), "subject": self.last_subject, "frame": self.last_frame}
+    def state_stats(self) -> dict[str, Any]:
+        return {"subject": self.last_subject, "frame": self.last_frame}
 
     def handle_packet(self, data: bytes, now: float | None = None) -> None:
         self.count("received")

@@ -87,8 +87,8 @@ class VMCController(UDPInput):
         self.sender_ok: int | None = None
         self.sender_time: float | None = None
 
-    def stats(self) -> dict[str, Any]:
-        return {**super().stats(), "pending": len(self._pending) + len(self._pending_presets),
+    def state_stats(self) -> dict[str, Any]:
+        return {"pending": len(self._pending) + len(self._pending_presets),
                 "sender_ok": self.sender_ok, "sender_time": self.sender_time,
                 "names": "arkit" if self._arkit_seen else ("vrm" if self._presets else None)}
 

@@ -86,6 +86,7 @@ class Batch:
     bad: dict[str, int] = field(default_factory=dict)
     details: dict[str, str] = field(default_factory=dict)  # the first detail per bad reason, for the log
     kernel_dropped: int | None = None
+    info: dict[str, Any] = field(default_factory=dict)  # the protocol's newest state fields, for the status
 
 
 def encode_batch(batch: Batch) -> bytes:
@@ -101,7 +102,7 @@ def encode_batch(batch: Batch) -> bytes:
             items.append(["r", len(data), meta])
             blobs.append(data)
     header = json.dumps({"items": items, "counts": batch.counts, "bad": batch.bad, "details": batch.details,
-                         "kd": batch.kernel_dropped}).encode()
+                         "kd": batch.kernel_dropped, "info": batch.info}).encode()
     return BATCH + _HEADER.pack(len(header)) + header + b"".join(blobs)
 
 
@@ -121,7 +122,7 @@ def _decode_batch(payload: bytes) -> Batch:
     head = json.loads(payload[start:start + n])
     offset = start + n
     batch = Batch(counts=dict(head["counts"]), bad=dict(head["bad"]), details=dict(head["details"]),
-                  kernel_dropped=head["kd"])
+                  kernel_dropped=head["kd"], info=dict(head.get("info") or {}))
     for item in head["items"]:
         if item[0] == "a":
             _, axes, received, seq, t = item
@@ -149,6 +150,7 @@ class Gatherer:
         self._forwarded_bytes = 0
         self._counts: Counter[str] = Counter()
         self._bad: Counter[str] = Counter()
+        self.info: dict[str, Any] = {}  # state fields the reader reports (newest wins), sent with each batch
 
     @property
     def pending(self) -> bool:
@@ -177,8 +179,8 @@ class Gatherer:
     def count(self, what: str, n: int = 1) -> None:
         self._counts[what] += n
 
-    def count_bad(self, reason: str, detail: str = "") -> None:
-        self._bad[reason] += 1
+    def count_bad(self, reason: str, detail: str = "", n: int = 1) -> None:
+        self._bad[reason] += n
         self._batch.details.setdefault(reason, detail)
 
     def _close_segment(self) -> None:
@@ -192,6 +194,7 @@ class Gatherer:
         self._close_segment()
         out = self._batch
         out.counts, out.bad, out.kernel_dropped = dict(self._counts), dict(self._bad), kernel_dropped
+        out.info = dict(self.info)
         self._batch = Batch()
         self._counts.clear()
         self._bad.clear()

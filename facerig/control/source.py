@@ -155,6 +155,7 @@ class Controller(ABC):
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter()
         self._bad: Counter[str] = Counter()
+        self._details: dict[str, str] = {}  # the first detail per bad reason (a receive process sends them on)
         self._kernel_drops: int | None = None  # SO_RXQ_OVFL's count, once a UDP socket reports it
 
     # -- hooks ------------------------------------------------------------------------------------
@@ -219,6 +220,8 @@ class Controller(ABC):
         with self._lock:
             first = self._bad[reason] == 0
             self._bad[reason] += n
+            if first:
+                self._details[reason] = detail
         if first:
             log.warning("%s: dropped bad input (%s)%s; further ones are only counted", self.name, reason,
                         f": {detail}" if detail else "")
@@ -230,6 +233,15 @@ class Controller(ABC):
             self.count(what, n)
         for reason, n in bad.items():
             self.count_bad(reason, details.get(reason, ""), n)
+
+    def take_counts(self) -> tuple[dict[str, int], dict[str, int], dict[str, str]]:
+        """The counts, bad counts and first details since the last call, and start again from zero (what a
+        receive process hands the server's controller, which adds them with :meth:`add_counts`)."""
+        with self._lock:
+            out = dict(self._counts), dict(self._bad), dict(self._details)
+            self._counts.clear()
+            self._bad.clear()
+        return out
 
     def stats(self) -> dict[str, Any]:
         with self._lock:

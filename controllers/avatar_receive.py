@@ -1,0 +1,105 @@
+"""VMC and Live Link Face over UDP in a receive process (:mod:`facerig.control.receive`; option ``receive``).
+
+At 20,000 datagrams a second a VMC input read on a thread of the server took a third of the render's
+rate and let the kernel drop more than half of them (issue 15, part 1).  As for OSC, the controller
+binds the socket and hands a duplicate to a spawned process, which runs the *same controller class's*
+``handle_packet`` on every datagram (decode, blend-shape bookkeeping, the ARKit mapping), with a stand-in
+for the control state that merges the resulting latent and head-pose values, newest per axis.  The
+server takes the merged values, the counters and the controller's state fields (a VMC sender's OK and
+time, a Live Link subject and frame) in batches.  Nothing needs forwarding: these inputs only set values.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import select
+import socket
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from facerig.control.receive import Gatherer, Reader, ReceiveOptions, serve
+from facerig.control.source import SO_RXQ_OVFL, ControllerContext, read_overflow
+
+DRAIN_MAX = 512  # datagrams read per wake-up before the server's channel is looked at again
+
+
+@dataclass(frozen=True)
+class AvatarSettings:
+    """What the process needs to build the controller: its class by name and its options (the ARKit
+    mapping included), as values that cross a spawn."""
+
+    module: str
+    cls: str
+    endpoint: str
+    options: Mapping[str, Any]
+    region_dims: Mapping[str, int]
+    receiving: ReceiveOptions = ReceiveOptions()
+    kernel_drops: bool = False
+
+
+class _Merging:
+    """Stands in for the control state in the process: each event's values are merged into the batch."""
+
+    def __init__(self, region_dims: Mapping[str, int]) -> None:
+        self.region_dims = dict(region_dims)
+        self.gatherer: Gatherer | None = None
+
+    def apply(self, event: Any, at: float | None = None) -> None:
+        assert self.gatherer is not None
+        self.gatherer.merge(event.axes, event.received if event.received is not None else time.time(),
+                            event.seq, event.t)
+
+
+class AvatarReader(Reader):
+    """The duplicated UDP socket, read without blocking, each datagram through the controller's handler."""
+
+    def __init__(self, sock: socket.socket, settings: AvatarSettings) -> None:
+        cls = getattr(importlib.import_module(settings.module), settings.cls)
+        self.target = _Merging(settings.region_dims)
+        self.ctrl = cls(settings.endpoint, ControllerContext(self.target), {**settings.options, "receive": "thread"})
+        self.sock = sock
+        sock.setblocking(False)
+        self._cmsg = socket.CMSG_SPACE(4) if settings.kernel_drops and SO_RXQ_OVFL is not None else 0
+        self.kernel_dropped = 0 if self._cmsg else None
+
+    def wait(self, conn: Any, timeout: float | None, sock: bool) -> tuple[bool, bool]:
+        readable, _, _ = select.select([self.sock, conn] if sock else [conn], [], [], timeout)
+        return conn in readable, self.sock in readable
+
+    def drain(self, gatherer: Gatherer) -> None:
+        self.target.gatherer = gatherer
+        sock = self.sock
+        try:
+            for _ in range(DRAIN_MAX):
+                try:
+                    if self._cmsg:  # every datagram carries the kernel's count as it was queued: read them all
+                        data, ancillary, _flags, _peer = sock.recvmsg(65536, self._cmsg)
+                        self.kernel_dropped = read_overflow(ancillary, self.kernel_dropped)
+                    else:
+                        data = sock.recv(65536)
+                except (BlockingIOError, InterruptedError):
+                    return
+                except OSError:
+                    return
+                if data:  # an empty datagram is the server's wake-up
+                    self.ctrl.handle_packet(data)
+        finally:
+            counts, bad, details = self.ctrl.take_counts()
+            counts.pop("applied", None)  # the server counts what it applies
+            for what, n in counts.items():
+                gatherer.count(what, n)
+            for reason, n in bad.items():
+                gatherer.count_bad(reason, details.get(reason, ""), n)
+            gatherer.info.update(self.ctrl.state_stats())
+
+    def close(self) -> None:
+        self.sock.close()  # our duplicate; the server's socket stays open
+
+
+def run(conn: Any, sock: socket.socket, settings: AvatarSettings) -> None:
+    """The receive process (spawned by a VMC or Live Link controller with ``receive = "process"``)."""
+    logging.disable(logging.WARNING)  # the server logs what the batches count (the first detail per reason)
+    serve(conn, lambda: AvatarReader(sock, settings), settings.receiving.batch_s, settings.receiving.nice)
