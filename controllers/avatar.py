@@ -69,7 +69,9 @@ class UDPInput(Controller):
         return {}
 
     def stats(self) -> dict[str, Any]:
-        return {**super().stats(), **(self._child_state if self.receiving.process else self.state_stats())}
+        # a receive process's fields once it has sent any (or while it runs), else this object's own
+        child = self._receiver is not None or bool(self._child_state)
+        return {**super().stats(), **(self._child_state if child else self.state_stats())}
 
     def emit_face(self, coefficients: np.ndarray | None, head: Sequence[float] | None,
                   received: float | None = None, t: float | None = None) -> None:
