@@ -493,8 +493,18 @@ def run_worker(source: str, head_dir: str, settings: dict[str, Any], loop: bool,
     item (counted as ``results_dropped``).  An error that ends the process goes out as ``("error", text)``.
     """
     from facerig.capture.sources import open_source
+    from facerig.runtime.logoutput import LogOutput
 
-    logging.basicConfig(level=logging.WARNING, format="facerig capture: %(message)s")
+    # never blocked by a stderr nobody reads (it is the server's): lines are dropped and counted instead
+    output = LogOutput(level=logging.WARNING, fmt="facerig capture: %(message)s").start()
+    try:
+        _run_worker(source, head_dir, settings, loop, results, stop, stats_every_s, open_source)
+    finally:
+        output.stop()
+
+
+def _run_worker(source: str, head_dir: str, settings: dict[str, Any], loop: bool, results: Any, stop: Any,
+                stats_every_s: float, open_source: Any) -> None:
     counters = {"results_dropped": 0, "processed": 0, "no_face": 0}
     try:
         options = LiveOptions(**settings)

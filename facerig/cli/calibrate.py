@@ -31,6 +31,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=positive_float, default=3.0, help="length of the recording (default 3)")
     p.add_argument("--out", type=Path, help="calibration file (default SHOW/capture-calibration.json)")
     p.add_argument("--show", type=Path, default=Path("facerig-show"), help="show folder (default ./facerig-show)")
+    p.add_argument("--curve-server-key", type=Path, metavar="FILE",
+                   help="a tcp:// SOURCE that speaks CURVE: its server's public key (server.key)")
+    p.add_argument("--curve-client-key", type=Path, metavar="FILE",
+                   help="... and this client's secret key (NAME.key_secret, from facerig keys DIR --client NAME)")
     return p
 
 
@@ -49,8 +53,16 @@ def run(args: argparse.Namespace) -> int:
     from facerig.head import demo_head_path
 
     out = args.out or args.show / "capture-calibration.json"
+    if bool(args.curve_server_key) != bool(args.curve_client_key):
+        raise FacerigError("--curve-server-key and --curve-client-key go together")
+    curve = (str(args.curve_server_key), str(args.curve_client_key)) if args.curve_server_key else None
+    if curve is not None:
+        from facerig.wire.curve import load_keys
+
+        load_keys(curve[0], secret=False)  # a file that is not a key: one line now, not a reader that retries
+        load_keys(curve[1], secret=True)
     pipeline = LivePipeline(args.head or demo_head_path(), LiveOptions(mode=args.mode))
-    source = open_source(args.source)
+    source = open_source(args.source, curve=curve)
     stop = threading.Event()
     reader = threading.Thread(target=source.run, args=(stop,), name="facerig-calibrate-reader", daemon=True)
     reader.start()

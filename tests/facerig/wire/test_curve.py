@@ -215,3 +215,16 @@ def test_capture_curve_keys_come_in_pairs_of_real_files(keys, tmp_path):
         CaptureOptions(curve_server_key=str(folder / "server.key"), curve_client_key=str(tmp_path / "no")).validate()
     CaptureOptions(curve_server_key=str(folder / "server.key"),
                    curve_client_key=str(folder / "desk.key_secret")).validate()
+
+
+def test_calibrate_takes_curve_keys_in_pairs_and_names_a_file_that_is_not_one(keys, tmp_path, capsys):
+    pytest.importorskip("mediapipe", reason="facerig calibrate needs the capture extra")
+    folder, _ = keys
+    src = "tcp://127.0.0.1:1"
+    assert main(["calibrate", src, "--curve-server-key", str(folder / "server.key")]) == 1
+    assert "--curve-server-key and --curve-client-key go together" in capsys.readouterr().err
+    bad = tmp_path / "x.key_secret"
+    bad.write_text("nope\n")
+    assert main(["calibrate", src, "--curve-server-key", str(folder / "server.key"), "--curve-client-key",
+                 str(bad)]) == 1
+    assert "x.key_secret: not a ZeroMQ certificate" in capsys.readouterr().err
