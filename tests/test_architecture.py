@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: Lowest first.  Each entry is a top-level module or subpackage of facerig.
 LAYERS: list[tuple[str, ...]] = [
     ("facerig.errors",),
-    ("facerig.config", "facerig.wire", "facerig.geom"),
+    ("facerig.config", "facerig.wire", "facerig.geom", "facerig.infra"),
     ("facerig.head", "facerig.region_model", "facerig.control", "facerig.sinks"),
     ("facerig.registry",),
     ("facerig.compose", "facerig.render", "facerig.show"),

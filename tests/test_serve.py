@@ -215,7 +215,7 @@ def test_a_port_in_use_is_one_clear_line(demo_server):
 
 def test_a_stderr_nobody_reads_does_not_stop_the_render(tmp_path):
     """A status line every frame fills a never-read stderr pipe (shrunk to a page) within seconds; the render goes
-    on (the log output drops lines and counts them, facerig.runtime.logoutput) instead of blocking on it."""
+    on (the log output drops lines and counts them, facerig.infra.logoutput) instead of blocking on it."""
     from serving import server_status
 
     config = tmp_path / "serve.toml"

@@ -493,7 +493,7 @@ def run_worker(source: str, head_dir: str, settings: dict[str, Any], loop: bool,
     item (counted as ``results_dropped``).  An error that ends the process goes out as ``("error", text)``.
     """
     from facerig.capture.sources import open_source
-    from facerig.runtime.logoutput import LogOutput
+    from facerig.infra.logoutput import LogOutput
 
     # never blocked by a stderr nobody reads (it is the server's): lines are dropped and counted instead
     output = LogOutput(level=logging.WARNING, fmt="facerig capture: %(message)s").start()

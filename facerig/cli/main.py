@@ -50,11 +50,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     # Log records go through a bounded queue to one writer thread: a stderr nobody reads must not block
-    # the render loop (facerig.runtime.logoutput).  Where logging is already set up (an embedding
+    # the render loop (facerig.infra.logoutput).  Where logging is already set up (an embedding
     # program, pytest), it is left alone, as logging.basicConfig would.
     output = None
     if not logging.getLogger().handlers:
-        from facerig.runtime.logoutput import LogOutput
+        from facerig.infra.logoutput import LogOutput
 
         output = LogOutput(sys.stderr, logging.DEBUG if args.verbose else logging.INFO,
                            "facerig: %(message)s" if not args.verbose else "%(asctime)s %(name)s: %(message)s").start()

@@ -34,8 +34,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from facerig.control.source import Backoff
 from facerig.errors import FacerigError
+from facerig.infra.backoff import Backoff
 
 log = logging.getLogger(__name__)
 

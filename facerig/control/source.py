@@ -13,7 +13,6 @@ import socket
 import struct
 import sys
 import threading
-import time
 from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable, Mapping
@@ -22,6 +21,7 @@ from typing import Any, ClassVar, Protocol
 
 from facerig.control.state import ControlEvent
 from facerig.errors import FacerigError
+from facerig.infra.backoff import Backoff
 
 log = logging.getLogger(__name__)
 
@@ -115,28 +115,6 @@ class ControllerContext:
 #: Linux's socket option (include/uapi/asm-generic/socket.h: 40) when Python's socket module does not name it.
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
 _CMSG_SPACE = socket.CMSG_SPACE(4) if hasattr(socket, "CMSG_SPACE") else 0
-RESTART_MIN_S, RESTART_MAX_S, RESTART_RESET_S = 0.1, 5.0, 10.0  # a dead controller loop's restart backoff
-
-
-class Backoff:
-    """Delays before starting again something that died: 0.1 s doubling to 5 s, back to 0.1 s once it
-    has run 10 s (a controller loop, a receive process)."""
-
-    def __init__(self) -> None:
-        self._low, self._high, self._reset_s = RESTART_MIN_S, RESTART_MAX_S, RESTART_RESET_S
-        self._delay = self._low
-        self._since = time.monotonic()
-
-    def started(self) -> None:
-        """It (re)started now."""
-        self._since = time.monotonic()
-
-    def next(self) -> float:
-        """It died: how long to wait before the next start."""
-        if time.monotonic() - self._since > self._reset_s:
-            self._delay = self._low
-        delay, self._delay = self._delay, min(self._delay * 2, self._high)
-        return delay
 
 
 class Controller(ABC):

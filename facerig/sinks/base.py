@@ -19,6 +19,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from facerig.errors import FacerigError
+from facerig.infra.backoff import Backoff
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +86,7 @@ class Sink(ABC):
         self.sent = 0
         self.send_dropped = 0  # frames the transport itself refused (e.g. a subscriber at its HWM)
         self.send_errors = 0  # of those, the frames whose send raised
+        self.thread_restarts = 0  # times the sink's thread died and was started again
         # How long each of the last sends took (ms), through the transport's own send call: the cost of
         # publishing, which runs here, beside the render loop (``facerig bench`` reports it as publish_ms).
         self.send_ms: collections.deque[float] = collections.deque(maxlen=1000)
@@ -105,8 +107,26 @@ class Sink(ABC):
 
     def start(self) -> None:
         self._open()
-        self._thread = threading.Thread(target=self._worker, name=f"facerig-sink-{self.name}", daemon=True)
+        self._thread = threading.Thread(target=self._guard, name=f"facerig-sink-{self.name}", daemon=True)
         self._thread.start()
+
+    def _guard(self) -> None:
+        """Run the worker; one that dies (of what the per-frame catch does not take: a plugin's
+        ``sys.exit``, an error in ``_idle``'s own bookkeeping) is started again after a :class:`Backoff`
+        and counted as ``thread_restarts``, so the sink comes back instead of silently sending nothing."""
+        backoff = Backoff()
+        while True:
+            backoff.started()
+            try:
+                self._worker()
+                return  # stopped
+            except BaseException:  # noqa: BLE001 - logged and restarted; the show goes on
+                self.thread_restarts += 1
+                delay = backoff.next()
+                log.exception("sink %s: its thread died; starting it again in %.1f s", self.name, delay)
+            with self._cond:
+                if self._stopping or self._cond.wait_for(lambda: self._stopping, delay):
+                    return
 
     def put(self, frame: Frame) -> None:
         """Queue a frame without blocking; when full, the oldest queued frame is dropped and counted."""
@@ -153,4 +173,5 @@ class Sink(ABC):
 
     def stats(self) -> dict[str, int]:
         return {"sent": self.sent, "dropped": self.dropped + self.send_dropped,
-                "queue_dropped": self.dropped, "send_dropped": self.send_dropped, "send_errors": self.send_errors}
+                "queue_dropped": self.dropped, "send_dropped": self.send_dropped, "send_errors": self.send_errors,
+                "thread_restarts": self.thread_restarts}

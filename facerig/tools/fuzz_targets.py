@@ -38,6 +38,13 @@ class Target:
     seeds: Callable[[], list[bytes]]
 
 
+def _controller(name: str) -> Any:
+    """A built-in controller class, found as serve finds it (an entry point), never imported by name."""
+    from facerig.registry import CONTROLLERS, Registry
+
+    return Registry().get(CONTROLLERS, name)
+
+
 def _state() -> Any:
     from facerig.control.state import ControlState, SmoothingConfig
 
@@ -117,8 +124,7 @@ def _osc_stream_seeds() -> list[bytes]:
 
 def _osc_controller(scratch: Path) -> OneInput:
     from facerig.control.source import ControllerContext
-    from facerig_controllers.osc import OSCController
-
+    OSCController = _controller("osc")  # noqa: N806 - a class
     state = _state()
     ctrl = OSCController("127.0.0.1:0", ControllerContext(state), {})
 
@@ -142,16 +148,13 @@ def _vmc_seeds() -> list[bytes]:
 
 
 def _avatar_controller(which: str) -> Callable[[Path], OneInput]:
-    """The VMC or Live Link controller (``facerig_controllers.vmc`` / ``.livelink``) with the default mapping."""
+    """The VMC or Live Link controller (entry points ``vmc``, ``livelink``) with the default mapping."""
 
     def make(scratch: Path) -> OneInput:
-        import importlib
-
         from facerig.control.source import ControllerContext
         from facerig.wire.arkit_map import default_mapping
 
-        cls = getattr(importlib.import_module(f"facerig_controllers.{which}"),
-                      {"vmc": "VMCController", "livelink": "LiveLinkController"}[which])
+        cls = _controller(which)
         state = _state()
         ctrl = cls("127.0.0.1:0", ControllerContext(state), {"arkit_mapping": default_mapping(DIMS)})
 
@@ -241,8 +244,7 @@ def _stream_seeds() -> list[bytes]:
 def _midi(scratch: Path) -> OneInput:
     from facerig.control.source import ControllerContext
     from facerig.wire import midi
-    from facerig_controllers.midi import MidiController
-
+    MidiController = _controller("midi")  # noqa: N806 - a class
     state = _state()
     ctrl = MidiController("all", ControllerContext(state), {})
     ctrl.load_mapping()
@@ -400,8 +402,7 @@ def _model_seeds(plugin: str) -> Callable[[], list[bytes]]:
 # -- the web page: WebSocket messages and HTTP requests ------------------------------------------------------------
 def _web_message(scratch: Path) -> OneInput:
     from facerig.control.source import ControllerContext
-    from facerig_controllers.web import WebController
-
+    WebController = _controller("web")  # noqa: N806 - a class
     state = _state()
     ctrl = WebController("127.0.0.1:0", ControllerContext(state), {})
 
@@ -426,8 +427,7 @@ def _http(scratch: Path) -> OneInput:
     import socket
 
     from facerig.control.source import ControllerContext
-    from facerig_controllers.web import WebController
-
+    WebController = _controller("web")  # noqa: N806 - a class
     state = _state()
     ctrl = WebController("127.0.0.1:0", ControllerContext(state), {})
     ctrl.start()

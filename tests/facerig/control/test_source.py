@@ -29,7 +29,7 @@ class _Flaky(Controller):
 
 
 def test_a_loop_that_dies_is_restarted_with_backoff_and_counted(monkeypatch, caplog):
-    monkeypatch.setattr("facerig.control.source.RESTART_MIN_S", 0.01)
+    monkeypatch.setattr("facerig.infra.backoff.RESTART_MIN_S", 0.01)
     c = _Flaky(failures=3)
     c.start()
     try:
@@ -42,7 +42,7 @@ def test_a_loop_that_dies_is_restarted_with_backoff_and_counted(monkeypatch, cap
 
 
 def test_stop_during_the_backoff_ends_the_thread_at_once(monkeypatch):
-    monkeypatch.setattr("facerig.control.source.RESTART_MIN_S", 3600.0)  # only stop can end the wait
+    monkeypatch.setattr("facerig.infra.backoff.RESTART_MIN_S", 3600.0)  # only stop can end the wait
     c = _Flaky(failures=1)
     c.start()
     assert wait_for(lambda: c.stats().get("thread_restarts") == 1)
@@ -51,7 +51,7 @@ def test_stop_during_the_backoff_ends_the_thread_at_once(monkeypatch):
 
 
 def test_backoff_doubles_to_its_ceiling_and_starts_low_again_after_a_long_run():
-    from facerig.control.source import RESTART_MAX_S, RESTART_MIN_S, RESTART_RESET_S, Backoff
+    from facerig.infra.backoff import RESTART_MAX_S, RESTART_MIN_S, RESTART_RESET_S, Backoff
 
     b = Backoff()
     delays = [b.next() for _ in range(8)]

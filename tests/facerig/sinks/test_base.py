@@ -96,3 +96,37 @@ def test_each_send_is_timed_through_the_transports_own_call(monkeypatch):
         sink.stop()
     assert list(sink.send_ms) == pytest.approx([7.0, 3.0])
     assert sink.sent == 1 and sink.send_dropped == 1
+
+
+class ExitingSink(Sink):
+    """A plugin that calls sys.exit in its first send: the per-frame catch does not take SystemExit."""
+
+    name = "exiting"
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.got = []
+
+    def _open(self):
+        pass
+
+    def _send(self, frame):
+        if not self.got and frame.seq == 0:
+            self.got.append(None)
+            raise SystemExit(3)
+        self.got.append(frame.seq)
+        return True
+
+
+def test_a_sink_thread_that_dies_is_started_again_and_counted(monkeypatch):
+    monkeypatch.setattr("facerig.infra.backoff.RESTART_MIN_S", 0.01)
+    sink = ExitingSink("x", Topology(np.zeros((1, 3), np.int32), np.zeros((1, 2), np.float32)), queue_size=4)
+    sink.start()
+    try:
+        sink.put(frame(0))
+        assert wait_for(lambda: sink.stats()["thread_restarts"] == 1)
+        assert wait_for(lambda: 1 in sink.got, action=lambda: sink.put(frame(1)))
+        assert sink._thread.is_alive()
+    finally:
+        returns(sink.stop)
+    assert not sink._thread.is_alive()

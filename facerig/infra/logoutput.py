@@ -60,6 +60,7 @@ class LogOutput:
 
     @property
     def dropped(self) -> int:
+        """Lines dropped since the writer last reported drops (it reports them before its next line)."""
         return self.handler.dropped
 
     @property

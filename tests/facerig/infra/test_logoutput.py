@@ -8,7 +8,7 @@ import io
 import logging
 import threading
 
-from facerig.runtime.logoutput import LogOutput
+from facerig.infra.logoutput import LogOutput
 from waiting import HANG_GUARD_S, wait_for
 
 
@@ -42,8 +42,7 @@ def test_logging_never_waits_for_a_stuck_stream_and_counts_what_it_drops():
 
         threading.Thread(target=log_many, daemon=True).start()
         assert done.wait(HANG_GUARD_S), "logging blocked on the stuck stream"
-        # the queue holds ten, the writer (stuck) one or none yet: the rest were dropped and counted
-        assert out.dropped in (489, 490)
+        assert out.pending in (9, 10)  # bounded: the rest were dropped (counted, reported below)
         stream.free.set()
         assert wait_for(lambda: out.pending == 0)
         logger.info("after")
@@ -53,7 +52,7 @@ def test_logging_never_waits_for_a_stuck_stream_and_counts_what_it_drops():
         root.handlers[:], root.level = saved
     text = stream.getvalue()
     assert "x: line 0\n" in text and "log line(s) dropped: the log output (stderr) was not being read" in text
-    lost = int(text.split("facerig: ")[1].split(" ")[0])
+    lost = sum(int(line.split()[1]) for line in text.splitlines() if line.startswith("facerig: "))  # each report
     assert lost + text.count("x: line ") == 500
 
 

@@ -1,0 +1,1 @@
+"""What every stage may use and none owns: restart delays (backoff), log output that never blocks (logoutput)."""
