@@ -79,3 +79,40 @@ def test_a_head_toml_loads_or_is_one_config_error(synthetic_head, data):
             load_head(head)
         except FacerigError as exc:
             assert "head.toml" in str(exc) or str(head) in str(exc)
+
+
+def _folder_bytes(plugin: str) -> st.SearchStrategy[bytes]:
+    """The campaign's model-folder input: ``c`` + a config.json or ``m`` + a model.safetensors, each random
+    or the shipped one cut and with bytes flipped."""
+    seeds = fuzz_targets.TARGETS[f"model_{plugin}"].seeds()
+
+    def damage(seed: bytes, cut: int, flips: list[tuple[int, int]]) -> bytes:
+        b = bytearray(seed[: max(1, len(seed) - cut)])
+        for i, v in flips:
+            if len(b) > 1:
+                b[1 + i % (len(b) - 1)] = v
+        return bytes(b)
+
+    return st.one_of(st.builds(lambda k, b: k + b, st.sampled_from([b"c", b"m"]), st.binary(max_size=300)),
+                     st.builds(damage, st.sampled_from(seeds), st.integers(0, 4000),
+                               st.lists(st.tuples(st.integers(0, 1 << 20), st.integers(0, 255)), max_size=4)))
+
+
+_model_folder_inputs: dict[str, object] = {}
+
+
+def _model_target(plugin: str):
+    """One loader per plugin for the module (copying the folder once): the campaign's own target."""
+    if plugin not in _model_folder_inputs:
+        _model_folder_inputs[plugin] = fuzz_targets.TARGETS[f"model_{plugin}"].make(Path(tempfile.mkdtemp()))
+    return _model_folder_inputs[plugin]
+
+
+@settings(max_examples=60, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(["pca", "vae"]).flatmap(lambda p: st.tuples(st.just(p), _folder_bytes(p))))
+def test_a_model_folder_loads_and_decodes_or_is_one_plugin_error(case):
+    """A region model folder whose config.json or safetensors is random or damaged: the plugin's load
+    gives a model that decodes to its declared shapes, or one FacerigError; never another exception."""
+    plugin, data = case
+    _model_target(plugin)(data)
