@@ -13,15 +13,14 @@ from __future__ import annotations
 
 import importlib
 import logging
-import select
 import socket
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from facerig.control.receive import Gatherer, Reader, ReceiveOptions, serve
-from facerig.control.source import SO_RXQ_OVFL, ControllerContext, read_overflow
+from facerig.control.receive import DatagramReader, Gatherer, ReceiveOptions, serve
+from facerig.control.source import ControllerContext, read_overflow
 
 DRAIN_MAX = 512  # datagrams read per wake-up before the server's channel is looked at again
 
@@ -53,21 +52,14 @@ class _Merging:
                             event.seq, event.t)
 
 
-class AvatarReader(Reader):
-    """The duplicated UDP socket, read without blocking, each datagram through the controller's handler."""
+class AvatarReader(DatagramReader):
+    """The duplicated UDP socket, each datagram through the controller class's own handler."""
 
     def __init__(self, sock: socket.socket, settings: AvatarSettings) -> None:
+        super().__init__(sock, settings.kernel_drops)
         cls = getattr(importlib.import_module(settings.module), settings.cls)
         self.target = _Merging(settings.region_dims)
         self.ctrl = cls(settings.endpoint, ControllerContext(self.target), {**settings.options, "receive": "thread"})
-        self.sock = sock
-        sock.setblocking(False)
-        self._cmsg = socket.CMSG_SPACE(4) if settings.kernel_drops and SO_RXQ_OVFL is not None else 0
-        self.kernel_dropped = 0 if self._cmsg else None
-
-    def wait(self, conn: Any, timeout: float | None, sock: bool) -> tuple[bool, bool]:
-        readable, _, _ = select.select([self.sock, conn] if sock else [conn], [], [], timeout)
-        return conn in readable, self.sock in readable
 
     def drain(self, gatherer: Gatherer) -> None:
         self.target.gatherer = gatherer
@@ -94,9 +86,6 @@ class AvatarReader(Reader):
             for reason, n in bad.items():
                 gatherer.count_bad(reason, details.get(reason, ""), n)
             gatherer.info.update(self.ctrl.state_stats())
-
-    def close(self) -> None:
-        self.sock.close()  # our duplicate; the server's socket stays open
 
 
 def run(conn: Any, sock: socket.socket, settings: AvatarSettings) -> None:

@@ -15,15 +15,14 @@ which reads, decodes and routes every datagram and:
 
 from __future__ import annotations
 
-import select
 import socket
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from facerig.control.receive import Gatherer, Reader, ReceiveOptions, serve
-from facerig.control.source import SO_RXQ_OVFL, read_overflow
+from facerig.control.receive import DatagramReader, Gatherer, ReceiveOptions, serve
+from facerig.control.source import read_overflow
 from facerig.wire import osc as wire
 
 from .osc import PREFIX, Action, OSCRouter, Reply, RouteError, SetAxes, allowed, limit_reply, networks
@@ -112,20 +111,13 @@ def _no_status() -> dict[str, Any]:
     raise RuntimeError("the receive process forwards /facerig/status to the server")
 
 
-class UDPReader(Reader):
-    """The duplicated UDP socket, read without blocking; the kernel's drop count from SO_RXQ_OVFL."""
+class UDPReader(DatagramReader):
+    """The duplicated UDP socket, each datagram through :class:`OSCIntake`; pongs sent from here."""
 
     def __init__(self, sock: socket.socket, settings: ReceiveSettings) -> None:
-        self.sock = sock
+        super().__init__(sock, settings.kernel_drops)
         self.settings = settings
         self.osc = OSCIntake(settings)
-        sock.setblocking(False)
-        self._cmsg = socket.CMSG_SPACE(4) if settings.kernel_drops and SO_RXQ_OVFL is not None else 0
-        self.kernel_dropped = 0 if self._cmsg else None
-
-    def wait(self, conn: Any, timeout: float | None, sock: bool) -> tuple[bool, bool]:
-        readable, _, _ = select.select([self.sock, conn] if sock else [conn], [], [], timeout)
-        return conn in readable, self.sock in readable
 
     def drain(self, gatherer: Gatherer) -> None:
         sock, size = self.sock, self.settings.max_packet
@@ -145,9 +137,6 @@ class UDPReader(Reader):
                     sock.sendto(reply, peer)
                 except OSError:
                     gatherer.count("reply_failed")
-
-    def close(self) -> None:
-        self.sock.close()  # our duplicate; the server's socket stays open
 
 
 def run(conn: Any, sock: socket.socket, settings: ReceiveSettings) -> None:

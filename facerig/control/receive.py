@@ -26,7 +26,9 @@ import json
 import logging
 import multiprocessing
 import os
+import select
 import signal
+import socket
 import struct
 import time
 from collections import Counter
@@ -222,6 +224,26 @@ class Reader:
 
     def close(self) -> None:
         """Release the socket."""
+
+
+class DatagramReader(Reader):
+    """A receive process's duplicate of a UDP socket, read without blocking; with ``kernel_drops`` the
+    kernel's drop count (``SO_RXQ_OVFL``) comes with the datagrams (``recvmsg`` and ``self._cmsg``)."""
+
+    def __init__(self, sock: socket.socket, kernel_drops: bool) -> None:
+        from facerig.control.source import SO_RXQ_OVFL
+
+        self.sock = sock
+        sock.setblocking(False)
+        self._cmsg = socket.CMSG_SPACE(4) if kernel_drops and SO_RXQ_OVFL is not None else 0
+        self.kernel_dropped = 0 if self._cmsg else None
+
+    def wait(self, conn: Any, timeout: float | None, sock: bool) -> tuple[bool, bool]:
+        readable, _, _ = select.select([self.sock, conn] if sock else [conn], [], [], timeout)
+        return conn in readable, self.sock in readable
+
+    def close(self) -> None:
+        self.sock.close()  # our duplicate; the server's socket stays open
 
 
 def serve(conn: Any, open_reader: Callable[[], Reader], batch_s: float, nice: int = 0) -> None:
