@@ -96,9 +96,8 @@ class UDPInput(Controller):
 
             from .avatar_receive import AvatarSettings, run
 
-            plain = {k: v for k, v in self.options.items() if k not in ("arkit_mapping",)}
             settings = AvatarSettings(type(self).__module__, type(self).__name__, self.endpoint,
-                                      {**plain, "arkit_mapping": self.mapping}, dict(self.context.target.region_dims),
+                                      {**self.options, "arkit_mapping": self.mapping}, dict(self.context.target.region_dims),
                                       self.receiving, self._kernel_drops is not None)
             self._receiver = ReceiveProcess(self.name, run, (sock, settings))
             try:

@@ -20,9 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from facerig.control.receive import DatagramReader, Gatherer, ReceiveOptions, serve
-from facerig.control.source import ControllerContext, read_overflow
-
-DRAIN_MAX = 512  # datagrams read per wake-up before the server's channel is looked at again
+from facerig.control.source import ControllerContext
 
 
 @dataclass(frozen=True)
@@ -63,19 +61,8 @@ class AvatarReader(DatagramReader):
 
     def drain(self, gatherer: Gatherer) -> None:
         self.target.gatherer = gatherer
-        sock = self.sock
         try:
-            for _ in range(DRAIN_MAX):
-                try:
-                    if self._cmsg:  # every datagram carries the kernel's count as it was queued: read them all
-                        data, ancillary, _flags, _peer = sock.recvmsg(65536, self._cmsg)
-                        self.kernel_dropped = read_overflow(ancillary, self.kernel_dropped)
-                    else:
-                        data = sock.recv(65536)
-                except (BlockingIOError, InterruptedError):
-                    return
-                except OSError:
-                    return
+            for data, _peer in self.datagrams(65536):
                 if data:  # an empty datagram is the server's wake-up
                     self.ctrl.handle_packet(data)
         finally:
@@ -86,7 +73,6 @@ class AvatarReader(DatagramReader):
             for reason, n in bad.items():
                 gatherer.count_bad(reason, details.get(reason, ""), n)
             gatherer.info.update(self.ctrl.state_stats())
-
 
 def run(conn: Any, sock: socket.socket, settings: AvatarSettings) -> None:
     """The receive process (spawned by a VMC or Live Link controller with ``receive = "process"``)."""

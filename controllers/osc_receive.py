@@ -22,12 +22,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from facerig.control.receive import DatagramReader, Gatherer, ReceiveOptions, serve
-from facerig.control.source import read_overflow
 from facerig.wire import osc as wire
 
 from .osc import PREFIX, Action, OSCRouter, Reply, RouteError, SetAxes, allowed, limit_reply, networks
 
-DRAIN_MAX = 512  # datagrams read per wake-up before the server's channel is looked at again
 #: Addresses the receive process never answers itself (the reply needs the server's state).
 SERVER_ONLY = frozenset({f"/{PREFIX}/status"})
 
@@ -120,24 +118,12 @@ class UDPReader(DatagramReader):
         self.osc = OSCIntake(settings)
 
     def drain(self, gatherer: Gatherer) -> None:
-        sock, size = self.sock, self.settings.max_packet
-        for i in range(DRAIN_MAX):
-            try:
-                if self._cmsg and i == 0:  # the kernel's count is cumulative: once a wake-up is enough
-                    data, ancillary, _flags, peer = sock.recvmsg(size, self._cmsg)
-                    self.kernel_dropped = read_overflow(ancillary, self.kernel_dropped)
-                else:
-                    data, peer = sock.recvfrom(size)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                return  # e.g. ICMP port unreachable from an earlier reply: the next read goes on
+        for data, peer in self.datagrams(self.settings.max_packet):
             for reply in self.osc.take(gatherer, data, peer, time.time()):
                 try:
-                    sock.sendto(reply, peer)
+                    self.sock.sendto(reply, peer)
                 except OSError:
                     gatherer.count("reply_failed")
-
 
 def run(conn: Any, sock: socket.socket, settings: ReceiveSettings) -> None:
     """The receive process (spawned by the OSC controller with ``receive = "process"``)."""

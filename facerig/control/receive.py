@@ -32,10 +32,11 @@ import socket
 import struct
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+from facerig.control.source import SO_RXQ_OVFL, read_overflow
 from facerig.errors import FacerigError
 from facerig.infra.backoff import Backoff
 
@@ -46,6 +47,7 @@ ACK = b"k"  # server -> process: the batch is taken, send the next
 HELLO, BATCH = b"H", b"B"  # process -> server: the first message (its start-up result), then batches
 _HEADER = struct.Struct("!I")
 HOLD_S = 0.01  # while the server has not taken a batch: how often to read on (pings, the kernel's buffer)
+DRAIN_MAX = 512  # datagrams read per wake-up before the server's channel is looked at again
 START_TIMEOUT_S = 60.0  # a spawn imports numpy and the protocol's modules: seconds on a loaded machine
 
 Axes = tuple[tuple[str, int, float], ...]
@@ -231,8 +233,6 @@ class DatagramReader(Reader):
     kernel's drop count (``SO_RXQ_OVFL``) comes with the datagrams (``recvmsg`` and ``self._cmsg``)."""
 
     def __init__(self, sock: socket.socket, kernel_drops: bool) -> None:
-        from facerig.control.source import SO_RXQ_OVFL
-
         self.sock = sock
         sock.setblocking(False)
         self._cmsg = socket.CMSG_SPACE(4) if kernel_drops and SO_RXQ_OVFL is not None else 0
@@ -241,6 +241,24 @@ class DatagramReader(Reader):
     def wait(self, conn: Any, timeout: float | None, sock: bool) -> tuple[bool, bool]:
         readable, _, _ = select.select([self.sock, conn] if sock else [conn], [], [], timeout)
         return conn in readable, self.sock in readable
+
+    def datagrams(self, size: int) -> Iterator[tuple[bytes, Any]]:
+        """(data, peer) for what the socket holds now, at most :data:`DRAIN_MAX` a wake-up.  Each datagram
+        carries the kernel's drop count as it stood when it was queued, so it is read from every one: the
+        count is exact as of the last datagram read."""
+        sock = self.sock
+        for _ in range(DRAIN_MAX):
+            try:
+                if self._cmsg:
+                    data, ancillary, _flags, peer = sock.recvmsg(size, self._cmsg)
+                    self.kernel_dropped = read_overflow(ancillary, self.kernel_dropped)
+                else:
+                    data, peer = sock.recvfrom(size)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return  # e.g. ICMP port unreachable from an earlier reply: the next read goes on
+            yield data, peer
 
     def close(self) -> None:
         self.sock.close()  # our duplicate; the server's socket stays open

@@ -125,7 +125,7 @@ class Sink(ABC):
                 delay = backoff.next()
                 log.exception("sink %s: its thread died; starting it again in %.1f s", self.name, delay)
             with self._cond:
-                if self._stopping or self._cond.wait_for(lambda: self._stopping, delay):
+                if self._cond.wait_for(lambda: self._stopping, delay):
                     return
 
     def put(self, frame: Frame) -> None:
