@@ -3,8 +3,12 @@
 Off unless ``--livelink HOST:PORT`` names an address: the app sends to port 11111, which Unreal's own
 receiver also uses (``--livelink 0.0.0.0:11111`` where Unreal is not on the same host, and point the
 app at this machine).  Each packet's 52 coefficients go through the head's ARKit mapping, and
-HeadYaw/HeadPitch/HeadRoll (radians, facerig's signs: :mod:`facerig.wire.pose`) become the head pose;
-the eye rotations are not used (the eye latents' gaze comes from the eyeLook coefficients).
+HeadYaw/HeadPitch/HeadRoll (radians, facerig's signs: :mod:`facerig.wire.pose`) become the head pose.
+The gaze reaches the eye latents through the eyeLook coefficients; the ``gaze`` option says where those
+come from: ``auto`` (the default) takes the packet's own, and where all eight are 0 while the eye
+rotations are not (a sender that fills in the rotations only), the eye rotations converted
+(:func:`facerig.wire.pose.eye_look_from_rotations`); ``coefficients`` the packet's only; ``rotations``
+the eye rotations always.
 
 A packet without a face (the header alone) holds the face where it is and is counted as ``no_face``;
 one of the wrong length or version, with non-finite values or a subject other than the ``subject``
@@ -21,7 +25,10 @@ import numpy as np
 
 from facerig import ControllerContext
 from facerig.wire import livelink as wire
+from facerig.wire import pose
 from facerig_controllers.avatar import UDPInput
+
+GAZE_SOURCES = ("auto", "coefficients", "rotations")
 
 
 class LiveLinkController(UDPInput):
@@ -36,11 +43,15 @@ class LiveLinkController(UDPInput):
                  options: Mapping[str, Any] | None = None) -> None:
         super().__init__(endpoint, context, options)
         self.subject = str(self.options.get("subject", ""))
+        self.gaze = str(self.options.get("gaze", "auto"))
+        if self.gaze not in GAZE_SOURCES:
+            raise ValueError(f"livelink gaze: must be one of {', '.join(GAZE_SOURCES)}, got {self.gaze!r}")
+        self.gaze_from_rotations = 0  # packets whose eyeLook coefficients came from the eye rotations
         self.last_subject: str | None = None
         self.last_frame: int | None = None
 
     def state_stats(self) -> dict[str, Any]:
-        return {"subject": self.last_subject, "frame": self.last_frame}
+        return {"subject": self.last_subject, "frame": self.last_frame, "gaze_from_rotations": self.gaze_from_rotations}
 
     def handle_packet(self, data: bytes, now: float | None = None) -> None:
         self.count("received")
@@ -61,4 +72,20 @@ class LiveLinkController(UDPInput):
             return
         self.count("frames")
         head = tuple(math.degrees(v) for v in packet.head_ypr_rad)
-        self.emit_face(packet.coefficients, head, received=now)
+        self.emit_face(self._with_gaze(packet), head, received=now)
+
+    def _with_gaze(self, packet: wire.LiveLinkPacket) -> np.ndarray:
+        """The packet's coefficients, their eyeLook part from the eye rotations where ``gaze`` says so."""
+        c = packet.coefficients
+        if self.gaze == "coefficients":
+            return c
+        left, right = packet.eyes_yp_rad
+        if self.gaze == "auto" and (np.any(c[list(pose.EYE_LOOK_INDICES)] > 1e-6)
+                                    or not any(abs(v) > 1e-6 for v in (*left, *right))):
+            return c
+        c = np.array(c, np.float64)
+        deg = (math.degrees(left[0]), math.degrees(left[1])), (math.degrees(right[0]), math.degrees(right[1]))
+        for i, v in pose.eye_look_from_rotations(*deg).items():
+            c[i] = v
+        self.gaze_from_rotations += 1
+        return c

@@ -8,7 +8,8 @@ through the head's ARKit mapping (``options["arkit_mapping"]``, the inverse maps
   arkit_spelling`` (lowerCamel unless configured).  A target equal to facerig's own VMC input address
   (``options["vmc_in"]``) is refused at start: the face would drive itself.
 - :class:`LiveLinkOutSink`: a Live Link Face packet (version 6, 61 floats: the coefficients, the head
-  rotation in radians, the eye rotations 0), subject ``[sinks] livelink_subject``, a device id made at
+  rotation in radians, the eye yaw and pitch from the eyeLook coefficients, as
+  :func:`facerig.wire.pose.eye_rotations_from_look` gives them, the eye rolls 0), subject ``[sinks] livelink_subject``, a device id made at
   start, the frame time as frames of the serve rate since start (frame number and sub-frame).
 
 Both send through a connected UDP socket of their own.  Nobody listening (ICMP port unreachable) is
@@ -30,6 +31,7 @@ from facerig.errors import FacerigError
 from facerig.sinks.base import Frame, Sink
 from facerig.wire import arkit
 from facerig.wire import livelink as wire_livelink
+from facerig.wire import pose as wire_pose
 from facerig.wire import vmc as wire_vmc
 from facerig.wire.arkit_map import ArkitMapping, default_mapping
 
@@ -226,6 +228,8 @@ class LiveLinkOutSink(_AvatarOut):
         values = np.zeros(wire_livelink.VALUE_COUNT, np.float32)
         values[: arkit.COUNT] = self.coefficients(frame)
         values[arkit.COUNT: arkit.COUNT + 3] = np.radians(frame.head)
+        (lyaw, lpitch), (ryaw, rpitch) = wire_pose.eye_rotations_from_look(values[: arkit.COUNT])
+        values[arkit.COUNT + 3:] = np.radians([lyaw, lpitch, 0.0, ryaw, rpitch, 0.0])
         elapsed = max(0.0, frame.t - self.t0) * self.fps
         fps = (round(self.fps), 1) if float(self.fps).is_integer() else (round(self.fps * 1000), 1000)
         data = wire_livelink.encode(values, self.subject, self.device_id, int(elapsed), elapsed % 1.0, fps)

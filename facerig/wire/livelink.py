@@ -66,6 +66,14 @@ class LiveLinkPacket:
             return None
         return tuple(float(v) for v in self.values[arkit.COUNT: arkit.COUNT + 3])  # type: ignore[return-value]
 
+    @property
+    def eyes_yp_rad(self) -> tuple[tuple[float, float], tuple[float, float]] | None:
+        """(LeftEyeYaw, LeftEyePitch), (RightEyeYaw, RightEyePitch) in radians; the rolls are not read."""
+        if self.values is None:
+            return None
+        v = [float(x) for x in self.values[arkit.COUNT + 3:]]
+        return (v[0], v[1]), (v[3], v[4])
+
 
 def new_device_id() -> str:
     """A device id as the app makes one: "$" and a UUID, 37 characters."""

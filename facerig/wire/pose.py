@@ -11,7 +11,12 @@ the normalised humanoid bones (axes aligned with the world in T-pose).  Mirrorin
 to facerig's: a Unity quaternion (x, y, z, w) is facerig's (x, -y, -z, w).
 
 Live Link Face: HeadYaw, HeadPitch, HeadRoll in radians with facerig's signs (SPEC §5c is silent; the
-app's CSV recordings hold values of a fraction of one, which are radians).
+app's CSV recordings hold values of a fraction of one, which are radians).  The eye rotations
+(LeftEyeYaw/Pitch, RightEyeYaw/Pitch) take the same signs: yaw + turns the eye towards the image's right
+(the subject's left), pitch + up.  :func:`eye_look_from_rotations` and :func:`eye_rotations_from_look`
+convert them to and from ARKit's eight eyeLook coefficients, a coefficient of 1 being
+:data:`EYE_LOOK_FULL_DEG` of rotation (VRCFaceTracking normalises gaze the same way: 0..45 degrees to
+0..1; ARKit itself does not say).
 """
 
 from __future__ import annotations
@@ -21,7 +26,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from facerig.wire import arkit
+
 __all__ = [
+    "EYE_LOOK_FULL_DEG",
+    "eye_look_from_rotations",
+    "eye_rotations_from_look",
     "head_rotation",
     "matrix_to_quaternion",
     "quaternion_to_matrix",
@@ -93,3 +103,34 @@ def ypr_to_unity_quaternion(yaw: float, pitch: float, roll: float) -> tuple[floa
     """facerig's pose -> the Unity (VMC) rotation quaternion (x, y, z, w)."""
     x, y, z, w = matrix_to_quaternion(head_rotation(yaw, pitch, roll))
     return x, -y, -z, w
+
+
+#: Degrees of eye rotation that one eyeLook coefficient at 1 stands for (module docstring).
+EYE_LOOK_FULL_DEG = 45.0
+# Per eye: the coefficient a positive yaw raises, the one a negative yaw raises, then up and down.  Yaw + is
+# towards the subject's left: out for the left eye, in for the right.
+_EYE_LOOK = (("eyeLookOutLeft", "eyeLookInLeft", "eyeLookUpLeft", "eyeLookDownLeft"),
+             ("eyeLookInRight", "eyeLookOutRight", "eyeLookUpRight", "eyeLookDownRight"))
+EYE_LOOK_INDICES: tuple[int, ...] = tuple(arkit.NAMES.index(n) for eye in _EYE_LOOK for n in eye)
+
+
+def eye_look_from_rotations(left: Sequence[float], right: Sequence[float]) -> dict[int, float]:
+    """Each eye's (yaw, pitch) in degrees -> {coefficient index: value in 0..1} for the eight eyeLook
+    coefficients (a sender that gives eye rotations but no eyeLook coefficients still moves the gaze)."""
+    out: dict[int, float] = {}
+    for names, (yaw, pitch) in zip(_EYE_LOOK, (left, right), strict=True):
+        pos_yaw, neg_yaw, up, down = (arkit.NAMES.index(n) for n in names)
+        for i, v in ((pos_yaw, yaw), (neg_yaw, -yaw), (up, pitch), (down, -pitch)):
+            out[i] = min(1.0, max(0.0, float(v) / EYE_LOOK_FULL_DEG))
+    return out
+
+
+def eye_rotations_from_look(coefficients: Sequence[float]) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(52,) coefficients -> each eye's (yaw, pitch) in degrees: the inverse of
+    :func:`eye_look_from_rotations` for coefficients it gave (opposite pairs cancel)."""
+    c = np.asarray(coefficients, np.float64).reshape(arkit.COUNT)
+    eyes = []
+    for names in _EYE_LOOK:
+        pos_yaw, neg_yaw, up, down = (c[arkit.NAMES.index(n)] for n in names)
+        eyes.append((float(pos_yaw - neg_yaw) * EYE_LOOK_FULL_DEG, float(up - down) * EYE_LOOK_FULL_DEG))
+    return eyes[0], eyes[1]

@@ -160,6 +160,43 @@ def test_live_link_packets_move_the_face_and_the_head():
     assert (st["frames"], st["no_face"], st["bad"], st["subject"]) == (1, 1, 0, "iPhone")
 
 
+def eyes_packet(left, right, **values):
+    """A packet with eye rotations (yaw, pitch in degrees) and, optionally, eyeLook coefficients."""
+    v = np.zeros(61, np.float32)
+    for name, x in values.items():
+        v[arkit.index(name)] = x
+    v[55:61] = np.radians([left[0], left[1], 0.0, right[0], right[1], 0.0])
+    return livelink.encode(v, subject="iPhone")
+
+
+def test_live_link_eye_rotations_move_the_gaze_when_the_packet_has_no_eye_look_coefficients():
+    ctrl, state = make(LiveLinkController)
+    # Both eyes 45 degrees towards the subject's left: out for the left eye, in for the right.
+    ctrl.handle_packet(eyes_packet((45.0, 0.0), (45.0, 0.0)))
+    assert close(state.snapshot().targets, expected(eyeLookOutLeft=1.0, eyeLookInRight=1.0))
+    assert state.snapshot().targets["eyes"][0] == pytest.approx(1.6)  # the default mapping's gaze extreme
+    # Half-way down and to the subject's right.
+    ctrl.handle_packet(eyes_packet((-22.5, -22.5), (-22.5, -22.5)))
+    assert close(state.snapshot().targets, expected(eyeLookInLeft=0.5, eyeLookOutRight=0.5, eyeLookDownLeft=0.5,
+                                                    eyeLookDownRight=0.5))
+    # The packet's own eyeLook coefficients win in "auto": the rotations are not read then.
+    ctrl.handle_packet(eyes_packet((45.0, 0.0), (45.0, 0.0), eyeLookInLeft=0.2, eyeLookOutRight=0.2))
+    assert close(state.snapshot().targets, expected(eyeLookInLeft=0.2, eyeLookOutRight=0.2))
+    assert ctrl.stats()["gaze_from_rotations"] == 2
+
+
+@pytest.mark.parametrize(("gaze", "x"), [("coefficients", -0.32), ("rotations", 1.6)])
+def test_live_link_gaze_option_picks_the_coefficients_or_the_rotations(gaze, x):
+    ctrl, state = make(LiveLinkController, gaze=gaze)
+    ctrl.handle_packet(eyes_packet((45.0, 0.0), (45.0, 0.0), eyeLookInLeft=0.2, eyeLookOutRight=0.2))
+    assert state.snapshot().targets["eyes"][0] == pytest.approx(x)
+
+
+def test_live_link_gaze_option_is_checked():
+    with pytest.raises(ValueError, match="gaze"):
+        make(LiveLinkController, gaze="eyes")
+
+
 def test_bad_live_link_packets_are_counted_by_reason():
     ctrl, state = make(LiveLinkController, subject="iPhone")
     good = packet(jawOpen=1.0)

@@ -12,6 +12,7 @@ from facerig.sinks.avatar import LiveLinkOutSink, VMCOutSink, same_udp_endpoint
 from facerig.sinks.base import Frame, Topology
 from facerig.wire import arkit
 from facerig.wire.arkit_map import default_mapping
+from facerig.wire.pose import eye_rotations_from_look
 from waiting import wait_for
 
 TOPOLOGY = Topology(np.zeros((1, 3), np.int32), np.zeros((3, 2), np.float32))
@@ -59,6 +60,16 @@ def test_live_link_out_packets_carry_the_coefficients_and_the_head(receiver):
         assert p["version"] == 6 and p["subject"] == "Face1" and p["fps"] == (30, 1)
         assert np.allclose(p["values"][:52], MAPPING.to_coefficients(frame().latents), atol=1e-6)
         assert np.allclose(np.degrees(p["values"][52:55]), (-20.0, 5.0, 0.0), atol=1e-4)
+        assert np.allclose(p["values"][55:61], 0.0)  # looking ahead: the eyes do not turn
+        # Gaze towards the image's right (the subject's left): both eyes yaw +, as their eyeLook coefficients say.
+        looking = frame(seq=4, latents={"eyes": (0.8, -0.85), "mouth": (0.04, 0.79)})
+        sink.put(looking)
+        p = read_live_link(receiver.recv(65536))
+        c = MAPPING.to_coefficients(looking.latents)
+        assert c[arkit.index("eyeLookOutLeft")] > 0.1 and c[arkit.index("eyeLookInRight")] > 0.1
+        (ly, lp), (ry, rp) = eye_rotations_from_look(c)
+        assert ly > 4.0 and ry > 4.0
+        assert np.allclose(np.degrees(p["values"][55:61]), (ly, lp, 0.0, ry, rp, 0.0), atol=1e-4)
     finally:
         sink.stop()
 

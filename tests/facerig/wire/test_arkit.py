@@ -160,6 +160,20 @@ def test_head_pose_conventions():
         pose.quaternion_to_matrix((0, 0, 0, 0))
 
 
+def test_eye_rotations_and_eye_look_coefficients_convert_both_ways():
+    full = pose.EYE_LOOK_FULL_DEG
+    c = pose.eye_look_from_rotations((full, 0.0), (full, -full / 2))  # both to the subject's left; right eye down
+    assert set(c) == set(pose.EYE_LOOK_INDICES)
+    on = {arkit.NAMES[i]: v for i, v in c.items() if v}
+    assert on == {"eyeLookOutLeft": 1.0, "eyeLookInRight": 1.0, "eyeLookDownRight": 0.5}
+    assert pose.eye_look_from_rotations((3 * full, 0.0), (0.0, 0.0))[arkit.index("eyeLookOutLeft")] == 1.0  # clipped
+    for left, right in [((10.0, -5.0), (12.0, -4.0)), ((-30.0, 20.0), (-25.0, 0.0)), ((0.0, 0.0), (0.0, 0.0))]:
+        coeffs = np.zeros(arkit.COUNT)
+        for i, v in pose.eye_look_from_rotations(left, right).items():
+            coeffs[i] = v
+        assert np.allclose(pose.eye_rotations_from_look(coeffs), (left, right))
+
+
 # -- VMC frames and Live Link packets --------------------------------------------------------------------
 def test_a_vmc_frame_is_one_bundle_as_vmc_senders_send_it():
     c = np.linspace(0, 1, 52)
