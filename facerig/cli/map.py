@@ -19,6 +19,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset folder of the head's performer")
     p.add_argument("--head", required=True, type=Path, help="head folder with trained region models")
     p.add_argument("--ridge", type=positive_float, default=1e-3, help="ridge penalty (default 0.001)")
+    p.add_argument("--affine", action="store_true",
+                   help="affine maps only (default: each coefficient -> latent map gets a radial-basis correction "
+                        "where cross-validation over stretches of the clip says it helps)")
     p.add_argument("--frames", choices=("all", "train"), default="all",
                    help="fit on all tracked frames (default) or the train split only (to measure on the val frames)")
     return p
@@ -27,10 +30,23 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace, registry=None) -> int:
     from facerig.models.arkit_fit import fit_head_mapping
 
-    mapping = fit_head_mapping(args.dataset, args.head, registry=registry, ridge=args.ridge, frames=args.frames)
+    mapping = fit_head_mapping(args.dataset, args.head, registry=registry, ridge=args.ridge, frames=args.frames,
+                               kernel=not args.affine)
     for region, rep in mapping.fit.get("regions", {}).items():
         r2 = rep.get("to_latents_r2", [])
         print(f"{region}: coefficients -> latents R^2 {', '.join(f'{v:.2f}' for v in r2[:6])}"
-              f"{' ...' if len(r2) > 6 else ''}; {len(rep.get('to_coefficients_r2', {}))} coefficients out")
+              f"{' ...' if len(r2) > 6 else ''}; {len(rep.get('to_coefficients_r2', {}))} coefficients out"
+              f"{_kernel_note(rep.get('kernel'))}")
     print(f"{mapping.fit['samples']} frames -> {mapping.source}")
     return 0
+
+
+def _kernel_note(rep: dict | None) -> str:
+    """How the radial-basis correction went: its cross-validated R^2 against the affine map's."""
+    if not rep:
+        return ""
+    if "cv_r2_kernel" not in rep:
+        return f"; no kernel ({rep.get('kernel')})"
+    used = "kernel" not in rep
+    return (f"; {'with' if used else 'no'} kernel (cross-validated R^2 {rep['cv_r2_kernel']:.2f} against the affine "
+            f"map's {rep['cv_r2_affine']:.2f})")

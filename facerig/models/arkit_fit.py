@@ -10,7 +10,8 @@ own training data, where both sides are known for every tracked frame:
 
 :func:`facerig.wire.arkit_map.fit_mapping` then fits both directions per region (ridge regression), the
 coefficient -> latent map reading only the coefficients landmarks support
-(:data:`facerig.control.calibration.SUPPORTED`).  The file's ``fit`` keeps the sample count, the R^2
+(:data:`facerig.control.calibration.SUPPORTED`), with a radial-basis correction where cross-validation
+says it helps (:func:`facerig.wire.arkit_map.fit_kernel`).  The file's ``fit`` keeps the sample count, the R^2
 per axis and the dataset performer's calibration.  Why a command of its own and not a step of ``facerig
 train``: the mapping needs every region's trained model at once, and a region retrained later is
 re-mapped with one command.
@@ -77,10 +78,13 @@ def dataset_samples(dataset: str | Path, head_dir: str | Path, registry: Any = N
 
 
 def fit_head_mapping(dataset: str | Path, head_dir: str | Path, registry: Any = None, ridge: float = 1e-3,
-                     write: bool = True, frames: str = "all") -> Any:
+                     write: bool = True, frames: str = "all", kernel: bool = True) -> Any:
     """Fit ``head_dir``'s ARKit mapping on ``dataset`` (module docstring) and write it into the head folder.
     ``frames``: "all" tracked frames (the most data: a head's mapping for the show), or "train" only (so
-    that the validation frames can measure it: the capture campaign's quality run)."""
+    that the validation frames can measure it: the capture campaign's quality run).  ``kernel``: the
+    coefficient -> latent maps get their radial-basis correction where cross-validation over stretches
+    of the clip says it helps (a VAE's latent axes are seldom linear in the coefficients); False: affine
+    only."""
     from facerig.control.calibration import SUPPORTED
     from facerig.wire.arkit_map import FILE_NAME, ArkitMapping, fit_mapping, save_mapping
 
@@ -89,7 +93,7 @@ def fit_head_mapping(dataset: str | Path, head_dir: str | Path, registry: Any = 
     coefficients = np.array([cal.coefficients(f) for f in s["features"]])
     inputs = {r: list(SUPPORTED) for r in s["latents"]}
     try:
-        fitted = fit_mapping(coefficients, s["latents"], ridge=ridge, inputs=inputs)
+        fitted = fit_mapping(coefficients, s["latents"], ridge=ridge, inputs=inputs, kernel=kernel)
     except ValueError as exc:
         raise FacerigError(f"{dataset}: the mapping cannot be fitted ({exc})") from None
     fit = {**fitted.fit, "dataset": str(dataset), "frames": frames, "calibration": cal.to_json(),

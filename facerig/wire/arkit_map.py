@@ -18,6 +18,16 @@ File: ``HEAD/arkit_mapping.json`` (JSON, no pickles)::
                                               "offset": [...]}}},
      "fit": {...}}
 
+``to_latents`` may carry a ``kernel`` as well (what :func:`fit_mapping` fits with ``kernel=True``): a
+Gaussian radial-basis correction added to the affine map, ``sum_k weights[k] * exp(-|(c[inputs] -
+centres[k]) / scale|^2 / width)``, for the parts of a latent that are not linear in the coefficients (a
+VAE's axes often are not).  It is built from the fitting samples, so far from every sample it fades to
+0 and the map is affine again::
+
+    "kernel": {"centres": [[...], ...], "scale": [...], "width": 12.5, "weights": [[...], ...]}
+
+(``centres`` K x len(inputs), ``scale`` len(inputs), ``weights`` K x D.)
+
 Names may be in any of the three spellings (stored lowerCamel).  A region may have either map or
 both; a coefficient may be an output of one region only.  ``fit`` is free-form provenance
 (:func:`fit_mapping` writes its sample count, ridge and per-axis R^2).
@@ -48,13 +58,30 @@ VERSION = 1
 __all__ = [
     "FILE_NAME",
     "ArkitMapping",
+    "Kernel",
     "RegionMap",
     "default_mapping",
+    "fit_kernel",
     "fit_mapping",
     "load_mapping",
     "mapping_for_head",
     "save_mapping",
 ]
+
+
+@dataclass(frozen=True, eq=False)
+class Kernel:
+    """A radial-basis correction of a to_latents map (module docstring)."""
+
+    centres: np.ndarray  # (K, len(inputs))
+    scale: np.ndarray  # (len(inputs),)
+    width: float
+    weights: np.ndarray  # (K, D)
+
+    def __call__(self, c: np.ndarray) -> np.ndarray:
+        """(..., len(inputs)) coefficients -> (..., D) the correction."""
+        d = (((np.asarray(c, np.float64)[..., None, :] - self.centres) / self.scale) ** 2).sum(-1)
+        return np.exp(-d / self.width) @ self.weights
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,6 +95,7 @@ class RegionMap:
     outputs: tuple[int, ...] = ()  # coefficient indices written by to_coefficients
     to_coefficients: np.ndarray | None = None  # (len(outputs), D)
     coefficient_offset: np.ndarray | None = None  # (len(outputs),)
+    kernel: Kernel | None = None  # a radial-basis correction added to to_latents
 
 
 class ArkitMapping:
@@ -91,8 +119,14 @@ class ArkitMapping:
     def to_latents(self, coefficients: np.ndarray) -> dict[str, np.ndarray]:
         """(52,) coefficients in 0..1 -> {region: (D,) latents} for every region with a to_latents map."""
         c = np.clip(np.asarray(coefficients, np.float64).reshape(arkit.COUNT), 0.0, 1.0)
-        return {n: r.to_latents @ c[list(r.inputs)] + r.latent_offset
-                for n, r in self.regions.items() if r.to_latents is not None}
+        out = {}
+        for n, r in self.regions.items():
+            if r.to_latents is None:
+                continue
+            x = c[list(r.inputs)]
+            z = r.to_latents @ x + r.latent_offset
+            out[n] = z + r.kernel(x) if r.kernel is not None else z
+        return out
 
     def to_coefficients(self, latents: Mapping[str, Sequence[float]]) -> np.ndarray:
         """{region: latents} -> (52,) coefficients in 0..1; those no map writes stay 0."""
@@ -113,6 +147,10 @@ class ArkitMapping:
             if r.to_latents is not None:
                 entry["to_latents"] = {"inputs": [arkit.NAMES[i] for i in r.inputs],
                                        "matrix": r.to_latents.tolist(), "offset": r.latent_offset.tolist()}
+                if r.kernel is not None:
+                    k = r.kernel
+                    entry["to_latents"]["kernel"] = {"centres": k.centres.tolist(), "scale": k.scale.tolist(),
+                                                     "width": k.width, "weights": k.weights.tolist()}
             if r.to_coefficients is not None:
                 entry["to_coefficients"] = {"outputs": [arkit.NAMES[i] for i in r.outputs],
                                             "matrix": r.to_coefficients.tolist(),
@@ -240,6 +278,26 @@ def _affine(path: Path, where: str, value: Any, names_key: str, dim: int,
             _matrix(path, f"{where}.offset", [value.get("offset")], 1, rows)[0])
 
 
+def _kernel(path: Path, where: str, value: Any, inputs: int, dim: int) -> Kernel:
+    if not isinstance(value, dict):
+        raise _err(path, where, "must be a table")
+    unknown = sorted(set(value) - {"centres", "scale", "width", "weights"})
+    if unknown:
+        raise _err(path, f"{where}.{unknown[0]}", "unknown key")
+    centres = value.get("centres")
+    count = len(centres) if isinstance(centres, list) else -1
+    if count < 1:
+        raise _err(path, f"{where}.centres", "must be a non-empty list of lists of numbers")
+    scale = _matrix(path, f"{where}.scale", [value.get("scale")], 1, inputs)[0]
+    if (scale <= 0).any():
+        raise _err(path, f"{where}.scale", "must be positive")
+    width = value.get("width")
+    if not isinstance(width, int | float) or isinstance(width, bool) or not (math.isfinite(width) and width > 0):
+        raise _err(path, f"{where}.width", "must be a positive number")
+    return Kernel(_matrix(path, f"{where}.centres", centres, count, inputs), scale, float(width),
+                  _matrix(path, f"{where}.weights", value.get("weights"), count, dim))
+
+
 def load_mapping(path: str | Path, region_dims: Mapping[str, int] | None = None) -> ArkitMapping:
     """Read and check a mapping file; errors name the file and the field.  ``region_dims`` (the head's
     regions and latent sizes) also checks that every region exists with that size."""
@@ -281,6 +339,8 @@ def load_mapping(path: str | Path, region_dims: Mapping[str, int] | None = None)
         if fwd is not None:
             kw["inputs"], kw["to_latents"], kw["latent_offset"] = _affine(
                 path, f"{at}.to_latents", fwd, "inputs", dim, names_are_rows=False)
+            if fwd.get("kernel") is not None:
+                kw["kernel"] = _kernel(path, f"{at}.to_latents.kernel", fwd["kernel"], len(kw["inputs"]), dim)
         inv = entry.get("to_coefficients")
         if inv is not None:
             kw["outputs"], kw["to_coefficients"], kw["coefficient_offset"] = _affine(
@@ -320,9 +380,64 @@ def _r2(y: np.ndarray, pred: np.ndarray) -> np.ndarray:
     return np.where(ss > 0, 1.0 - ((y - pred) ** 2).sum(0) / np.where(ss > 0, ss, 1.0), 0.0)
 
 
+#: The kernel's settings :func:`fit_kernel` chooses from: the ridge on its weights, and its width as a
+#: multiple of the median squared distance between the samples.
+KERNEL_RIDGES = (0.03, 0.1, 0.3, 1.0)
+KERNEL_WIDTHS = (0.5, 1.0, 2.0)
+KERNEL_FOLDS = 5
+KERNEL_MIN_GAIN = 0.01  # the cross-validated R^2 it must add to the affine map's to be kept
+
+
+def _kernel_fit(x: np.ndarray, y: np.ndarray, ridge: float, lam: float, width: float) -> tuple[Any, Kernel]:
+    """The affine ridge fit of ``y`` on ``x`` and a Gaussian kernel ridge fit of what it leaves."""
+    w, b = _ridge(x, y, ridge)
+    scale = np.maximum(x.std(0), 1e-6)
+    xs = x / scale
+    d = ((xs[:, None] - xs[None]) ** 2).sum(-1)
+    h = width * max(float(np.median(d)), 1e-9)
+    alpha = np.linalg.solve(np.exp(-d / h) + lam * np.eye(len(x)), y - (x @ w.T + b))
+    return (w, b), Kernel(x.copy(), scale, h, alpha)
+
+
+def fit_kernel(x: np.ndarray, y: np.ndarray, ridge: float = 1e-3) -> tuple[Kernel | None, dict[str, Any]]:
+    """The affine map's radial-basis correction for samples ``x`` (N, inputs) -> ``y`` (N, D), or None where
+    it does not help: its ridge and width chosen by cross-validation over :data:`KERNEL_FOLDS` contiguous
+    blocks of the samples (in time order, so that a block is a stretch of the clip the fit did not see, not
+    frames interleaved with its neighbours), and kept where it adds :data:`KERNEL_MIN_GAIN` to the
+    affine map's cross-validated R^2.  Returns it and the report."""
+    n = len(x)
+    if n < 4 * KERNEL_FOLDS:
+        return None, {"kernel": "too few samples"}
+    blocks = np.array_split(np.arange(n), KERNEL_FOLDS)
+
+    def cv_error(lam: float | None, width: float) -> float:
+        err = 0.0
+        for held in blocks:
+            keep = np.setdiff1d(np.arange(n), held)
+            if lam is None:
+                w, b = _ridge(x[keep], y[keep], ridge)
+                pred = x[held] @ w.T + b
+            else:
+                (w, b), k = _kernel_fit(x[keep], y[keep], ridge, lam, width)
+                pred = x[held] @ w.T + b + k(x[held])
+            err += float(((pred - y[held]) ** 2).sum())
+        return err
+
+    affine = cv_error(None, 1.0)
+    scores = {(lam, width): cv_error(lam, width) for lam in KERNEL_RIDGES for width in KERNEL_WIDTHS}
+    lam, width = min(scores, key=scores.get)
+    total = float(((y - y.mean(0)) ** 2).sum()) or 1.0
+    report = {"cv_r2_affine": round(1.0 - affine / total, 4), "cv_r2_kernel": round(1.0 - scores[lam, width] / total, 4),
+              "kernel_ridge": lam, "kernel_width": width}
+    if (affine - scores[lam, width]) / total < KERNEL_MIN_GAIN:
+        return None, {**report, "kernel": "no better than the affine map"}
+    return _kernel_fit(x, y, ridge, lam, width)[1], report
+
+
 def fit_mapping(coefficients: np.ndarray, latents: Mapping[str, np.ndarray], ridge: float = 1e-3,
                 inputs: Mapping[str, Sequence[str]] | None = None,
-                outputs: Mapping[str, Sequence[str]] | None = None, min_r2: float = 0.1) -> ArkitMapping:
+                outputs: Mapping[str, Sequence[str]] | None = None, min_r2: float = 0.1,
+                kernel: bool = False) -> ArkitMapping:
     """Fit both maps of every region from paired samples: ``coefficients`` (N, 52) in canonical order and
     ``latents`` {region: (N, D)} of the same N frames (e.g. a head's training frames, where both its
     tracked landmarks' coefficients and its latents are known).
@@ -330,7 +445,9 @@ def fit_mapping(coefficients: np.ndarray, latents: Mapping[str, np.ndarray], rid
     ``inputs`` (per region, ARKit names): the coefficients its latents are fitted on; default every
     coefficient that varies in the samples.  ``outputs``: the coefficients fitted on its latents;
     default each varying coefficient goes to the region whose latents explain it best (R^2 at least
-    ``min_r2``).  ``ridge`` is relative to the sample count (scale-free for the 0..1 coefficients)."""
+    ``min_r2``).  ``ridge`` is relative to the sample count (scale-free for the 0..1 coefficients).
+    ``kernel``: add a radial-basis correction to each coefficient -> latent map where cross-validation
+    says it helps (:func:`fit_kernel`; the samples must then be in time order)."""
     c = np.asarray(coefficients, np.float64)
     if c.ndim != 2 or c.shape[1] != arkit.COUNT:
         raise ValueError(f"coefficients must be (N, {arkit.COUNT}), got {c.shape}")
@@ -381,7 +498,13 @@ def fit_mapping(coefficients: np.ndarray, latents: Mapping[str, np.ndarray], rid
         if ins:
             w, b = _ridge(c[:, ins], z, ridge)
             kw.update(inputs=tuple(ins), to_latents=w, latent_offset=b)
-            rep["to_latents_r2"] = [round(float(v), 4) for v in _r2(z, c[:, ins] @ w.T + b)]
+            pred = c[:, ins] @ w.T + b
+            if kernel:
+                k, rep["kernel"] = fit_kernel(c[:, ins], z, ridge)
+                if k is not None:
+                    kw["kernel"] = k
+                    pred = pred + k(c[:, ins])
+            rep["to_latents_r2"] = [round(float(v), 4) for v in _r2(z, pred)]
         if outs:
             w, b = _ridge(z, c[:, outs], ridge)
             kw.update(outputs=tuple(outs), to_coefficients=w, coefficient_offset=b)

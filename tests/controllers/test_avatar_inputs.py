@@ -228,8 +228,21 @@ def test_datagrams_the_kernel_dropped_are_counted_by_the_receive_loop(cls):
             tx.sendto(packet, ctrl.address)
         loop.start()
         assert wait_for(lambda: ctrl.stats().get("received", 0) > 0)
-        tx.sendto(packet, ctrl.address)  # carries the count of those dropped before it, once the rest are read
-        assert wait_for(lambda: ctrl.stats().get("received", 0) + ctrl.stats()["kernel_dropped"] == 501), ctrl.stats()
+        # A datagram read carries the count of those dropped before it.  One sent while the buffer is still
+        # full is dropped too (on a loaded machine the loop may not have drained it yet), so send one at a
+        # time until one is read after the rest: then every datagram sent is either received or counted.
+        import time
+
+        sent, deadline = 500, time.monotonic() + 60
+        while time.monotonic() < deadline:
+            tx.sendto(packet, ctrl.address)
+            sent += 1
+            settle = time.monotonic() + 0.5
+            while time.monotonic() < settle and ctrl.stats().get("received", 0) + ctrl.stats()["kernel_dropped"] != sent:
+                time.sleep(0.005)
+            if ctrl.stats().get("received", 0) + ctrl.stats()["kernel_dropped"] == sent:
+                break
+        assert ctrl.stats().get("received", 0) + ctrl.stats()["kernel_dropped"] == sent, ctrl.stats()
         assert ctrl.stats()["kernel_dropped"] > 0
     finally:
         ctrl.stopping.set()

@@ -141,6 +141,67 @@ def test_fit_recovers_an_affine_map_from_paired_samples():
         am.fit_mapping(np.zeros((5, 3)), z)
 
 
+def _curved_samples(n, seed=0):
+    """Coefficients in time order and a latent that is not linear in them (a VAE axis bends like this)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 6 * np.pi, n)
+    c = np.zeros((n, 52))
+    blink, jaw = arkit.index("eyeBlinkLeft"), arkit.index("jawOpen")
+    c[:, blink] = 0.5 + 0.45 * np.sin(t)
+    c[:, jaw] = 0.5 + 0.45 * np.sin(1.7 * t + 1.0)
+    z = np.stack([np.sin(3.0 * c[:, blink]) * np.cos(2.0 * c[:, jaw]), 2.0 * c[:, jaw] ** 2], 1)
+    return c, {"mouth": z + rng.normal(0, 0.01, z.shape)}
+
+
+def test_the_kernel_fits_what_the_affine_map_cannot_and_the_file_keeps_it(tmp_path):
+    c, z = _curved_samples(300)
+    inputs = {"mouth": ["eyeBlinkLeft", "jawOpen"]}
+    affine = am.fit_mapping(c, z, inputs=inputs)
+    curved = am.fit_mapping(c, z, inputs=inputs, kernel=True)
+    rep = curved.fit["regions"]["mouth"]["kernel"]
+    assert rep["cv_r2_kernel"] > rep["cv_r2_affine"] + 0.1 and curved.regions["mouth"].kernel is not None
+    held_c, held_z = _curved_samples(100, seed=1)  # new samples of the same curve
+    err = {name: np.abs(np.array([m.to_latents(x)["mouth"] for x in held_c]) - held_z["mouth"]).mean()
+           for name, m in (("affine", affine), ("kernel", curved))}
+    assert err["kernel"] < 0.5 * err["affine"]
+    path = am.save_mapping(curved, tmp_path / am.FILE_NAME)
+    back = am.load_mapping(path, {"mouth": 2})
+    assert np.allclose(back.to_latents(held_c[3])["mouth"], curved.to_latents(held_c[3])["mouth"])
+    # Far from every sample the kernel fades: the map is the affine part there.
+    r = back.regions["mouth"]
+    far = np.zeros(52)
+    assert np.allclose(r.kernel(far[list(r.inputs)] + 40.0), 0.0)
+
+
+def test_a_kernel_that_does_not_help_is_left_out():
+    rng = np.random.default_rng(2)
+    c = np.zeros((200, 52))
+    c[:, arkit.index("jawOpen")] = rng.uniform(0, 1, 200)
+    z = {"mouth": np.stack([c[:, arkit.index("jawOpen")] * 2.0, -c[:, arkit.index("jawOpen")]], 1)
+         + rng.normal(0, 0.05, (200, 2))}
+    m = am.fit_mapping(c, z, inputs={"mouth": ["jawOpen"]}, kernel=True)
+    assert m.regions["mouth"].kernel is None
+    assert m.fit["regions"]["mouth"]["kernel"]["kernel"] == "no better than the affine map"
+
+
+@pytest.mark.parametrize("edit, where", [
+    (lambda k: k.update(width=-1), "kernel.width"),
+    (lambda k: k.update(scale=[0.0] * len(k["scale"])), "kernel.scale"),
+    (lambda k: k["weights"].pop(), "kernel.weights"),
+    (lambda k: k.update(centres=[]), "kernel.centres"),
+    (lambda k: k.update(spread=1), "kernel.spread"),
+])
+def test_a_bad_kernel_names_its_field(tmp_path, edit, where):
+    c, z = _curved_samples(120)
+    path = am.save_mapping(am.fit_mapping(c, z, inputs={"mouth": ["eyeBlinkLeft", "jawOpen"]}, kernel=True),
+                           tmp_path / am.FILE_NAME)
+    data = json.loads(path.read_text())
+    edit(data["regions"]["mouth"]["to_latents"]["kernel"])
+    path.write_text(json.dumps(data))
+    with pytest.raises(FacerigError, match=where):
+        am.load_mapping(path, {"mouth": 2})
+
+
 # -- the head pose ----------------------------------------------------------------------------------------
 def test_head_pose_conventions():
     r = pose.head_rotation(30, 0, 0)
