@@ -46,6 +46,7 @@ MODES = ("encoder", "landmarks")
 ENCODERS = ("auto", "distilled", "full")
 STAGES = ("decode", "landmarks", "track", "patches", "encode")
 MAX_RMSE_FRACTION = 0.04  # as facerig encode / prepare: a solve whose landmark error is larger is no face
+ZBUF_SHIFT = 4  # the coarse z-buffer's polygon fill: vertices to 1/16 of a pixel
 DEPTH_TOLERANCE_MM = 3.0  # unwrap's visibility tolerance (as prepare's) per z-buffer pixel of stride
 
 
@@ -123,26 +124,38 @@ def head_ypr(rotation: np.ndarray) -> tuple[float, float, float]:
 
 def coarse_depth_buffer(vertices_cam: np.ndarray, triangles: np.ndarray, camera: Any, stride: int,
                         expand: bool = True) -> np.ndarray:
-    """:func:`facerig.capture.texture.depth_buffer` rasterised ``stride`` times coarser: the visibility test
-    of a live frame at a fraction of the cost (the nearest surface per block of stride x stride pixels;
-    unwrap's depth tolerance grows with the stride).  ``expand``: repeated up to the frame's size; else
-    the coarse buffer itself, which :meth:`RegionUnwrap.patch` reads with its ``zbuf_stride``."""
-    from facerig.geom.raster import rasterize
+    """:func:`facerig.capture.texture.depth_buffer` ``stride`` times coarser: the visibility test of a live
+    frame at a fraction of the cost.  ``expand``: repeated up to the frame's size; else the coarse buffer
+    itself, which :meth:`RegionUnwrap.patch` reads with its ``zbuf_stride``.
+
+    Where the exact buffer interpolates each pixel's depth, this one paints the triangles that face the
+    camera far to near (OpenCV's polygon fill, sub-pixel vertices), each with the depth of its farthest
+    corner: 2 ms where the exact rasteriser took 6-7 (the demo head at 512 px, stride 3).  A pixel's value
+    is then at most one triangle's depth span behind the surface, so a texel of the visible surface passes
+    unwrap's depth test, and what a nearer surface hides by more than that span plus the tolerance stays
+    hidden; only on the fill's edge pixels (a nearer triangle's outline, about 1%) can it be in front.
+    Against the exact buffer at full size, the demo head's region patches differ on under 1% of their
+    texels (0.7% with the head turned 30 degrees; the exact rasteriser at this stride: 0.5%)."""
+    import cv2
 
     if stride <= 1:
         from facerig.capture.texture import depth_buffer
 
         return depth_buffer(vertices_cam, triangles, camera)
-    px = camera.project_camera(vertices_cam) / stride
-    depth = vertices_cam[:, 2]
     w, h = -(-camera.width // stride), -(-camera.height // stride)
     # Only the triangles that face the camera: a texel must face it to be sampled at all, and what hides
-    # one on a face mesh (the nose, a cheek) faces the camera too; half the triangles, half the work.
+    # one on a face mesh (the nose, a cheek) faces the camera too.
     v = vertices_cam[triangles]
     n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     front = np.asarray(triangles)[np.einsum("td,td->t", n, v.mean(1)) < 0.0]
-    tri, bary = rasterize(px[front], w, h, depth=-depth[front])
-    zc = np.where(tri >= 0, np.einsum("hwk,hwk->hw", bary, depth[front[np.maximum(tri, 0)]]), np.inf)
+    far = vertices_cam[:, 2][front].max(1)
+    order = np.argsort(-far, kind="stable")
+    # Pixel (row i, column j) has its centre at (j + 0.5, i + 0.5) (facerig.geom.raster); OpenCV's at (j, i).
+    pts = np.round((camera.project_camera(vertices_cam) / stride - 0.5) * (1 << ZBUF_SHIFT)).astype(np.int32)
+    zc = np.full((h, w), np.inf, np.float32)
+    for tri, z in zip(pts[front[order]], far[order].tolist(), strict=True):
+        cv2.fillConvexPoly(zc, tri, z, lineType=cv2.LINE_8, shift=ZBUF_SHIFT)
+    zc = zc.astype(np.float64)
     if not expand:
         return zc
     return np.repeat(np.repeat(zc, stride, 0), stride, 1)[: camera.height, : camera.width]

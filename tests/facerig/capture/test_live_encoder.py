@@ -179,3 +179,42 @@ def test_cli_distill_prints_and_writes(distilled, tmp_path, capsys):
     assert "--region nose" in capsys.readouterr().err
     assert main(["distill", str(ds), "--head", str(copy), "--stride", "40", "--quiet"]) == 1
     assert "larger than" in capsys.readouterr().err
+
+
+def test_the_coarse_depth_buffer_sees_what_the_exact_one_sees():
+    """The live path's painted z-buffer (stride 3, each triangle at its farthest corner's depth) against
+    prepare's exact one, on the demo head turned so that the nose hides part of the far side: the region
+    patches it gives are the exact buffer's on all but a sliver of texels (under 1%; 0.7% at 30 degrees)."""
+    from facerig.capture.camera import PinholeCamera
+    from facerig.capture.live import DEPTH_TOLERANCE_MM, RegionUnwrap, coarse_depth_buffer
+    from facerig.capture.texture import UVMap, depth_buffer, face_normals
+    from facerig.geom.raster import rasterize
+    from facerig.head import demo_head_path, load_head
+    from facerig.wire.pose import head_rotation
+
+    head = load_head(demo_head_path())
+    tw, th = head.spec.texture.width, head.spec.texture.height
+    tex_px = np.stack([head.uvs[:, 0] * tw, (1.0 - head.uvs[:, 1]) * th], 1).astype(np.float64)
+    uvmap = UVMap(tw, *rasterize(tex_px[head.triangles], tw, th))
+    static = head.texture.astype(np.float64) / 255.0
+    camera = PinholeCamera.from_fov(480, 480, 30.0)
+    rng = np.random.default_rng(1)
+    frame = rng.integers(0, 256, (480, 480, 3), dtype=np.uint8)
+    for yaw in (0.0, 30.0):
+        v = head.vertices.astype(np.float64) @ head_rotation(yaw, 5.0, 0.0).T
+        v = v * np.array([1.0, -1.0, -1.0])  # OpenCV camera: y down, z forward
+        v[:, 2] += 450.0
+        normals = face_normals(v, head.triangles)
+        exact = depth_buffer(v, head.triangles, camera)
+        coarse = coarse_depth_buffer(v, head.triangles, camera, 3, expand=False)
+        # In front of the nearest exact depth in its block only on the fill's edge pixels (a nearer
+        # triangle's outline, about 1% of them); elsewhere at or behind it.
+        blocks = exact.reshape(160, 3, 160, 3).min((1, 3))
+        both = np.isfinite(blocks) & np.isfinite(coarse)
+        assert both.sum() > 5000 and (coarse[both] < blocks[both] - 1e-6).mean() < 0.02
+        for spec in head.regions:
+            unwrap = RegionUnwrap(uvmap, spec.roi, head.triangles, static)
+            want = unwrap.patch(frame, v, normals, camera, exact, DEPTH_TOLERANCE_MM)
+            got = unwrap.patch(frame, v, normals, camera, coarse, 3 * DEPTH_TOLERANCE_MM, zbuf_stride=3)
+            differ = (np.abs(want - got).max(-1) > 0).mean()
+            assert differ < 0.01, (yaw, spec.name, differ)
