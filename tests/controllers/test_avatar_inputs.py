@@ -229,20 +229,18 @@ def test_datagrams_the_kernel_dropped_are_counted_by_the_receive_loop(cls):
         loop.start()
         assert wait_for(lambda: ctrl.stats().get("received", 0) > 0)
         # A datagram read carries the count of those dropped before it.  One sent while the buffer is still
-        # full is dropped too (on a loaded machine the loop may not have drained it yet), so send one at a
-        # time until one is read after the rest: then every datagram sent is either received or counted.
-        import time
+        # full would be dropped too (on a loaded machine the loop may not have drained it yet), so the carrier
+        # goes once the socket's queue is empty (FIONREAD: the next datagram's size, 0 when there is none).
+        import fcntl
+        import struct
+        import termios
 
-        sent, deadline = 500, time.monotonic() + 60
-        while time.monotonic() < deadline:
-            tx.sendto(packet, ctrl.address)
-            sent += 1
-            settle = time.monotonic() + 0.5
-            while time.monotonic() < settle and ctrl.stats().get("received", 0) + ctrl.stats()["kernel_dropped"] != sent:
-                time.sleep(0.005)
-            if ctrl.stats().get("received", 0) + ctrl.stats()["kernel_dropped"] == sent:
-                break
-        assert ctrl.stats().get("received", 0) + ctrl.stats()["kernel_dropped"] == sent, ctrl.stats()
+        def queued() -> int:
+            return struct.unpack("i", fcntl.ioctl(ctrl._sock.fileno(), termios.FIONREAD, b"\0\0\0\0"))[0]
+
+        assert wait_for(lambda: queued() == 0)
+        tx.sendto(packet, ctrl.address)
+        assert wait_for(lambda: ctrl.stats().get("received", 0) + ctrl.stats()["kernel_dropped"] == 501), ctrl.stats()
         assert ctrl.stats()["kernel_dropped"] > 0
     finally:
         ctrl.stopping.set()
