@@ -9,6 +9,8 @@ from pathlib import Path
 
 from facerig.cli.argtypes import positive_int
 
+STEPS = 3000  # facerig.models.distill.DEFAULT_STEPS (that module imports torch; tests keep the two equal)
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
@@ -23,7 +25,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--region", action="append", help="region to distil (repeatable; default all)")
     p.add_argument("--stride", type=positive_int, default=4,
                    help="sample every STRIDE-th texel in rows and columns (default 4: 1/16 of the texels)")
-    p.add_argument("--steps", type=positive_int, default=1500, help="training steps per region (default 1500)")
+    p.add_argument("--steps", type=positive_int, default=STEPS,
+                   help=f"training steps per region (default {STEPS})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the fit reports as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -28,7 +28,9 @@ from facerig.errors import FacerigError
 log = logging.getLogger(__name__)
 
 DEFAULT_STRIDE = 4
-DEFAULT_STEPS = 1500
+# 1500 left the student of liveportrait_d10's mouth at r 0.969 against its teacher on the held-out frames
+# (0.9997 on the training frames); 3000 reached 0.977 (docs/capture.md), at twice the minute or so
+DEFAULT_STEPS = 3000
 BATCH = 32
 LR = 2e-3
 GAIN_JITTER = 0.08  # per channel, multiplicative

@@ -30,6 +30,7 @@ from facerig.wire import arkit
 
 __all__ = [
     "EYE_LOOK_FULL_DEG",
+    "EYE_LOOK_INDICES",
     "eye_look_from_rotations",
     "eye_rotations_from_look",
     "head_rotation",

@@ -218,3 +218,10 @@ def test_the_coarse_depth_buffer_sees_what_the_exact_one_sees():
             got = unwrap.patch(frame, v, normals, camera, coarse, 3 * DEPTH_TOLERANCE_MM, zbuf_stride=3)
             differ = (np.abs(want - got).max(-1) > 0).mean()
             assert differ < 0.01, (yaw, spec.name, differ)
+
+
+def test_the_cli_default_steps_are_the_modules():
+    from facerig.cli.distill import STEPS
+    from facerig.models.distill import DEFAULT_STEPS
+
+    assert STEPS == DEFAULT_STEPS
