@@ -116,3 +116,44 @@ def test_a_model_folder_loads_and_decodes_or_is_one_plugin_error(case):
     gives a model that decodes to its declared shapes, or one FacerigError; never another exception."""
     plugin, data = case
     _model_target(plugin)(data)
+
+
+def _mapping_with_kernel() -> str:
+    """A small fitted mapping with a kernel, as facerig map writes it: the seed the damage starts from."""
+    import json
+
+    import numpy as np
+
+    from facerig.wire import arkit
+    from facerig.wire.arkit_map import fit_mapping
+
+    t = np.linspace(0, 6 * np.pi, 40)
+    c = np.zeros((40, arkit.COUNT))
+    c[:, arkit.index("jawOpen")] = 0.5 + 0.45 * np.sin(t)
+    c[:, arkit.index("eyeBlinkLeft")] = 0.5 + 0.45 * np.sin(1.7 * t)
+    z = np.stack([np.sin(3 * c[:, arkit.index("jawOpen")]), c[:, arkit.index("eyeBlinkLeft")] ** 2], 1)
+    m = fit_mapping(c, {"mouth": z}, inputs={"mouth": ["jawOpen", "eyeBlinkLeft"]}, kernel=True)
+    assert m.regions["mouth"].kernel is not None
+    return json.dumps(m.to_json())
+
+
+MAPPING = _mapping_with_kernel()
+
+
+@FUZZ
+@given(st.one_of(st.text(_chars, max_size=200), _damaged(MAPPING)))
+def test_an_arkit_mapping_loads_and_maps_or_is_one_error_naming_the_file(text):
+    import numpy as np
+
+    from facerig.wire.arkit_map import load_mapping
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "arkit_mapping.json"
+        path.write_text(text, encoding="utf-8")
+        try:
+            mapping = load_mapping(path, {"mouth": 2})
+        except FacerigError as exc:
+            assert str(path) in str(exc)
+            return
+        z = mapping.to_latents(np.full(52, 0.5))
+        assert all(np.isfinite(v).all() for v in z.values())
