@@ -388,15 +388,25 @@ KERNEL_FOLDS = 5
 KERNEL_MIN_GAIN = 0.01  # the cross-validated R^2 it must add to the affine map's to be kept
 
 
-def _kernel_fit(x: np.ndarray, y: np.ndarray, ridge: float, lam: float, width: float) -> tuple[Any, Kernel]:
-    """The affine ridge fit of ``y`` on ``x`` and a Gaussian kernel ridge fit of what it leaves."""
-    w, b = _ridge(x, y, ridge)
-    scale = np.maximum(x.std(0), 1e-6)
-    xs = x / scale
-    d = ((xs[:, None] - xs[None]) ** 2).sum(-1)
-    h = width * max(float(np.median(d)), 1e-9)
-    alpha = np.linalg.solve(np.exp(-d / h) + lam * np.eye(len(x)), y - (x @ w.T + b))
-    return (w, b), Kernel(x.copy(), scale, h, alpha)
+class _KernelBasis:
+    """What a kernel fit on samples ``x`` shares across its ridges and widths: the affine ridge fit of
+    ``y``, what it leaves, the inputs' scale and the samples' squared distances."""
+
+    def __init__(self, x: np.ndarray, y: np.ndarray, ridge: float) -> None:
+        self.x = x
+        self.affine = _ridge(x, y, ridge)
+        w, b = self.affine
+        self.residual = y - (x @ w.T + b)
+        self.scale = np.maximum(x.std(0), 1e-6)
+        xs = x / self.scale
+        self.d = ((xs[:, None] - xs[None]) ** 2).sum(-1)
+        self.median = max(float(np.median(self.d)), 1e-9)
+
+    def kernel(self, lam: float, width: float) -> Kernel:
+        """The Gaussian kernel ridge fit of the residual (``width`` times the median squared distance)."""
+        h = width * self.median
+        alpha = np.linalg.solve(np.exp(-self.d / h) + lam * np.eye(len(self.x)), self.residual)
+        return Kernel(self.x.copy(), self.scale, h, alpha)
 
 
 def fit_kernel(x: np.ndarray, y: np.ndarray, ridge: float = 1e-3) -> tuple[Kernel | None, dict[str, Any]]:
@@ -408,30 +418,24 @@ def fit_kernel(x: np.ndarray, y: np.ndarray, ridge: float = 1e-3) -> tuple[Kerne
     n = len(x)
     if n < 4 * KERNEL_FOLDS:
         return None, {"kernel": "too few samples"}
-    blocks = np.array_split(np.arange(n), KERNEL_FOLDS)
-
-    def cv_error(lam: float | None, width: float) -> float:
-        err = 0.0
-        for held in blocks:
-            keep = np.setdiff1d(np.arange(n), held)
-            if lam is None:
-                w, b = _ridge(x[keep], y[keep], ridge)
-                pred = x[held] @ w.T + b
-            else:
-                (w, b), k = _kernel_fit(x[keep], y[keep], ridge, lam, width)
-                pred = x[held] @ w.T + b + k(x[held])
-            err += float(((pred - y[held]) ** 2).sum())
-        return err
-
-    affine = cv_error(None, 1.0)
-    scores = {(lam, width): cv_error(lam, width) for lam in KERNEL_RIDGES for width in KERNEL_WIDTHS}
+    settings = [(lam, width) for lam in KERNEL_RIDGES for width in KERNEL_WIDTHS]
+    affine = 0.0
+    scores = dict.fromkeys(settings, 0.0)
+    for held in np.array_split(np.arange(n), KERNEL_FOLDS):
+        keep = np.setdiff1d(np.arange(n), held)
+        basis = _KernelBasis(x[keep], y[keep], ridge)
+        w, b = basis.affine
+        pred = x[held] @ w.T + b
+        affine += float(((pred - y[held]) ** 2).sum())
+        for lam, width in settings:
+            scores[lam, width] += float(((pred + basis.kernel(lam, width)(x[held]) - y[held]) ** 2).sum())
     lam, width = min(scores, key=scores.get)
     total = float(((y - y.mean(0)) ** 2).sum()) or 1.0
     report = {"cv_r2_affine": round(1.0 - affine / total, 4), "cv_r2_kernel": round(1.0 - scores[lam, width] / total, 4),
               "kernel_ridge": lam, "kernel_width": width}
     if (affine - scores[lam, width]) / total < KERNEL_MIN_GAIN:
         return None, {**report, "kernel": "no better than the affine map"}
-    return _kernel_fit(x, y, ridge, lam, width)[1], report
+    return _KernelBasis(x, y, ridge).kernel(lam, width), report
 
 
 def fit_mapping(coefficients: np.ndarray, latents: Mapping[str, np.ndarray], ridge: float = 1e-3,

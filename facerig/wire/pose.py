@@ -110,17 +110,17 @@ def ypr_to_unity_quaternion(yaw: float, pitch: float, roll: float) -> tuple[floa
 EYE_LOOK_FULL_DEG = 45.0
 # Per eye: the coefficient a positive yaw raises, the one a negative yaw raises, then up and down.  Yaw + is
 # towards the subject's left: out for the left eye, in for the right.
-_EYE_LOOK = (("eyeLookOutLeft", "eyeLookInLeft", "eyeLookUpLeft", "eyeLookDownLeft"),
-             ("eyeLookInRight", "eyeLookOutRight", "eyeLookUpRight", "eyeLookDownRight"))
-EYE_LOOK_INDICES: tuple[int, ...] = tuple(arkit.NAMES.index(n) for eye in _EYE_LOOK for n in eye)
+_EYE_LOOK = tuple(tuple(arkit.NAMES.index(n) for n in eye) for eye in (
+    ("eyeLookOutLeft", "eyeLookInLeft", "eyeLookUpLeft", "eyeLookDownLeft"),
+    ("eyeLookInRight", "eyeLookOutRight", "eyeLookUpRight", "eyeLookDownRight")))
+EYE_LOOK_INDICES: tuple[int, ...] = tuple(i for eye in _EYE_LOOK for i in eye)
 
 
 def eye_look_from_rotations(left: Sequence[float], right: Sequence[float]) -> dict[int, float]:
     """Each eye's (yaw, pitch) in degrees -> {coefficient index: value in 0..1} for the eight eyeLook
     coefficients (a sender that gives eye rotations but no eyeLook coefficients still moves the gaze)."""
     out: dict[int, float] = {}
-    for names, (yaw, pitch) in zip(_EYE_LOOK, (left, right), strict=True):
-        pos_yaw, neg_yaw, up, down = (arkit.NAMES.index(n) for n in names)
+    for (pos_yaw, neg_yaw, up, down), (yaw, pitch) in zip(_EYE_LOOK, (left, right), strict=True):
         for i, v in ((pos_yaw, yaw), (neg_yaw, -yaw), (up, pitch), (down, -pitch)):
             out[i] = min(1.0, max(0.0, float(v) / EYE_LOOK_FULL_DEG))
     return out
@@ -131,7 +131,7 @@ def eye_rotations_from_look(coefficients: Sequence[float]) -> tuple[tuple[float,
     :func:`eye_look_from_rotations` for coefficients it gave (opposite pairs cancel)."""
     c = np.asarray(coefficients, np.float64).reshape(arkit.COUNT)
     eyes = []
-    for names in _EYE_LOOK:
-        pos_yaw, neg_yaw, up, down = (c[arkit.NAMES.index(n)] for n in names)
+    for eye in _EYE_LOOK:
+        pos_yaw, neg_yaw, up, down = c[list(eye)]
         eyes.append((float(pos_yaw - neg_yaw) * EYE_LOOK_FULL_DEG, float(up - down) * EYE_LOOK_FULL_DEG))
     return eyes[0], eyes[1]
