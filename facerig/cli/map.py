@@ -22,6 +22,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--affine", action="store_true",
                    help="affine maps only (default: each coefficient -> latent map gets a radial-basis correction "
                         "where cross-validation over stretches of the clip says it helps)")
+    p.add_argument("--all-inputs", action="store_true",
+                   help="fit each region's latents on every supported coefficient (default: on its own part of the "
+                        "face's only, so a blink does not move the mouth)")
     p.add_argument("--frames", choices=("all", "train"), default="all",
                    help="fit on all tracked frames (default) or the train split only (to measure on the val frames)")
     return p
@@ -31,10 +34,12 @@ def run(args: argparse.Namespace, registry=None) -> int:
     from facerig.models.arkit_fit import fit_head_mapping
 
     mapping = fit_head_mapping(args.dataset, args.head, registry=registry, ridge=args.ridge, frames=args.frames,
-                               kernel=not args.affine)
+                               kernel=not args.affine, all_inputs=args.all_inputs)
     for region, rep in mapping.fit.get("regions", {}).items():
         r2 = rep.get("to_latents_r2", [])
-        print(f"{region}: coefficients -> latents R^2 {', '.join(f'{v:.2f}' for v in r2[:6])}"
+        m = mapping.regions.get(region)
+        n_in = len(m.inputs) if m is not None and m.to_latents is not None else 0
+        print(f"{region}: {n_in} coefficients -> latents R^2 {', '.join(f'{v:.2f}' for v in r2[:6])}"
               f"{' ...' if len(r2) > 6 else ''}; {len(rep.get('to_coefficients_r2', {}))} coefficients out"
               f"{_kernel_note(rep.get('kernel'))}")
     print(f"{mapping.fit['samples']} frames -> {mapping.source}")

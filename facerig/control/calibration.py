@@ -97,6 +97,9 @@ SIMPLE: dict[str, tuple[str, int]] = {
     "eyeLookUpRight": ("gaze_y_r", +1), "eyeLookDownRight": ("gaze_y_r", -1),
     "jawOpen": ("jaw", +1),
     "mouthSmileLeft": ("corner_up_l", +1), "mouthSmileRight": ("corner_up_r", +1),
+    # The other side of the same features: corners below their neutral height, lips closer than at rest.
+    "mouthFrownLeft": ("corner_up_l", -1), "mouthFrownRight": ("corner_up_r", -1),
+    "mouthPressLeft": ("lip_gap", -1), "mouthPressRight": ("lip_gap", -1),
     "browInnerUp": ("brow_inner", +1),
     "browOuterUpLeft": ("brow_outer_l", +1), "browOuterUpRight": ("brow_outer_r", +1),
     "browDownLeft": ("brow_l", -1), "browDownRight": ("brow_r", -1),

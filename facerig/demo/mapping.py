@@ -56,22 +56,20 @@ def grid_samples(head_dir: Path, grid: int = 7, size: int = 512, progress: bool 
     return {"features": np.array(feats), "latents": {r: np.array([z[r] for z in lat]) for r in lat[0]}}
 
 
-def region_inputs(region: str, supported: tuple[str, ...]) -> list[str]:
-    """The coefficients a region's latents are fitted on: its own part of the face.  On the demo's renders
-    every other coefficient only correlates by accident (its mouth opening also spreads the corners, which
-    reads as a smile), and a fit on all of them turns a performer's smile into the opposite."""
-    prefixes = {"eyes": ("eye",), "mouth": ("jaw", "mouth")}.get(region)
-    return [n for n in supported if prefixes is None or n.startswith(prefixes)]
+#: The demo's regions by their own part of the face: its eye renders move no brows, and its mouth opening
+#: also spreads the corners, which reads as a smile, so a fit on every coefficient turns a performer's smile
+#: into the opposite.
+DEMO_AREAS = {"eyes": ("eye",), "mouth": ("jaw", "mouth")}
 
 
 def fit_demo_mapping(head_dir: Path, grid: int = 7, size: int = 512, progress: bool = True) -> Any:
     from facerig.control.calibration import SUPPORTED, calibrate
-    from facerig.wire.arkit_map import FILE_NAME, ArkitMapping, fit_mapping, save_mapping
+    from facerig.wire.arkit_map import FILE_NAME, ArkitMapping, fit_mapping, region_inputs, save_mapping
 
     s = grid_samples(head_dir, grid, size, progress)
     cal = calibrate(s["features"], neutral_frames=1)
     coefficients = np.array([cal.coefficients(f) for f in s["features"]])
-    fitted = fit_mapping(coefficients, s["latents"], inputs={r: region_inputs(r, SUPPORTED) for r in s["latents"]})
+    fitted = fit_mapping(coefficients, s["latents"], inputs={r: region_inputs(r, SUPPORTED, DEMO_AREAS) for r in s["latents"]})
     fit = {**fitted.fit, "dataset": f"python -m facerig.demo.mapping: {grid}x{grid} renders per region at {size} px",
            "calibration": cal.to_json(),
            "inputs": "landmark-estimated ARKit coefficients (facerig.control.calibration.SUPPORTED)"}

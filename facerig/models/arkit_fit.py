@@ -10,7 +10,8 @@ own training data, where both sides are known for every tracked frame:
 
 :func:`facerig.wire.arkit_map.fit_mapping` then fits both directions per region (ridge regression), the
 coefficient -> latent map reading only the coefficients landmarks support
-(:data:`facerig.control.calibration.SUPPORTED`), with a radial-basis correction where cross-validation
+(:data:`facerig.control.calibration.SUPPORTED`) of the region's own part of the face
+(:data:`facerig.wire.arkit_map.REGION_AREAS`), with a radial-basis correction where cross-validation
 says it helps (:func:`facerig.wire.arkit_map.fit_kernel`).  The file's ``fit`` keeps the sample count, the R^2
 per axis and the dataset performer's calibration.  Why a command of its own and not a step of ``facerig
 train``: the mapping needs every region's trained model at once, and a region retrained later is
@@ -78,26 +79,28 @@ def dataset_samples(dataset: str | Path, head_dir: str | Path, registry: Any = N
 
 
 def fit_head_mapping(dataset: str | Path, head_dir: str | Path, registry: Any = None, ridge: float = 1e-3,
-                     write: bool = True, frames: str = "all", kernel: bool = True) -> Any:
+                     write: bool = True, frames: str = "all", kernel: bool = True, all_inputs: bool = False) -> Any:
     """Fit ``head_dir``'s ARKit mapping on ``dataset`` (module docstring) and write it into the head folder.
     ``frames``: "all" tracked frames (the most data: a head's mapping for the show), or "train" only (so
     that the validation frames can measure it: the capture campaign's quality run).  ``kernel``: the
     coefficient -> latent maps get their radial-basis correction where cross-validation over stretches
     of the clip says it helps (a VAE's latent axes are seldom linear in the coefficients); False: affine
-    only."""
+    only.  ``all_inputs``: each region's latents are fitted on every supported coefficient, not only its
+    own part of the face's (:data:`facerig.wire.arkit_map.REGION_AREAS`)."""
     from facerig.control.calibration import SUPPORTED
-    from facerig.wire.arkit_map import FILE_NAME, ArkitMapping, fit_mapping, save_mapping
+    from facerig.wire.arkit_map import FILE_NAME, ArkitMapping, fit_mapping, region_inputs, save_mapping
 
     s = dataset_samples(dataset, head_dir, registry, frames=frames)
     cal = s["calibration"]
     coefficients = np.array([cal.coefficients(f) for f in s["features"]])
-    inputs = {r: list(SUPPORTED) for r in s["latents"]}
+    inputs = {r: list(SUPPORTED) if all_inputs else region_inputs(r, SUPPORTED) for r in s["latents"]}
     try:
         fitted = fit_mapping(coefficients, s["latents"], ridge=ridge, inputs=inputs, kernel=kernel)
     except ValueError as exc:
         raise FacerigError(f"{dataset}: the mapping cannot be fitted ({exc})") from None
     fit = {**fitted.fit, "dataset": str(dataset), "frames": frames, "calibration": cal.to_json(),
-           "inputs": "landmark-estimated ARKit coefficients (facerig.control.calibration.SUPPORTED)"}
+           "inputs": "landmark-estimated ARKit coefficients (facerig.control.calibration.SUPPORTED)"
+                     + ("" if all_inputs else ", each region on its own part of the face's (REGION_AREAS)")}
     mapping = ArkitMapping(fitted.regions, source=str(Path(head_dir) / FILE_NAME), fit=fit)
     if write:
         save_mapping(mapping, Path(head_dir) / FILE_NAME)

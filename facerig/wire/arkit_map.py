@@ -367,6 +367,26 @@ def mapping_for_head(head_root: str | Path, region_dims: Mapping[str, int]) -> A
 
 
 # -- fitting --------------------------------------------------------------------------------------------
+#: The ARKit coefficients (by name prefix) of the parts of the face a built-in region's patch shows: what
+#: its latents are fitted on by default (:func:`region_inputs`).  The eye region shows the brows, and the
+#: cheeks a smile raises under the eyes (landmarks give no cheek coefficient; the smile's corners stand in);
+#: the mouth region shows none of the eyes.  A fit on every coefficient learns what the dataset's performer
+#: happened to do together (d10 looks down as they open their mouth) and then moves a puppeteer's mouth
+#: when they blink.
+REGION_AREAS: dict[str, tuple[str, ...]] = {
+    "eyes": ("eye", "brow", "cheekSquint", "mouthSmile"),
+    "mouth": ("jaw", "mouth", "cheekPuff", "tongue"),
+}
+
+
+def region_inputs(region: str, names: Sequence[str],
+                  areas: Mapping[str, tuple[str, ...]] = REGION_AREAS) -> list[str]:
+    """The coefficients of ``names`` that region ``region`` is fitted on: those of its own part of the face
+    (``areas``, by name prefix); every one of them for a region ``areas`` does not name."""
+    prefixes = areas.get(region)
+    return [n for n in names if prefixes is None or n.startswith(prefixes)]
+
+
 def _ridge(x: np.ndarray, y: np.ndarray, ridge: float) -> tuple[np.ndarray, np.ndarray]:
     """y ~ x @ w.T + b by ridge regression on centred data (the offset is not penalised)."""
     mx, my = x.mean(0), y.mean(0)

@@ -66,6 +66,12 @@ def test_neutral_gives_zero_and_each_feature_drives_its_coefficients():
     assert coefficient(gaze, "eyeLookInLeft") == 0.0 and coefficient(gaze, "eyeLookOutRight") == 0.0
     brows = cal.coefficients(moved(brow_inner=0.09, brow_l=-0.05))
     assert coefficient(brows, "browInnerUp") == pytest.approx(1.0) and coefficient(brows, "browDownLeft") == 1.0
+    # the other side of the smile and of the lips' gap: a corner below its neutral, the lips pressed
+    frown = cal.coefficients(moved(corner_up_l=-0.025, lip_gap=-0.01))
+    assert coefficient(frown, "mouthFrownLeft") == pytest.approx(0.5) and coefficient(frown, "mouthFrownRight") == 0.0
+    assert coefficient(frown, "mouthSmileLeft") == 0.0
+    assert coefficient(frown, "mouthPressLeft") == coefficient(frown, "mouthPressRight") == pytest.approx(1.0)
+    assert coefficient(c, "mouthFrownRight") == 0.0 and coefficient(c, "mouthPressLeft") == 0.0
     unsupported = [n for n in arkit.NAMES if n.startswith(("cheek", "nose", "tongue", "mouthRoll", "jawLeft"))]
     assert all(coefficient(c, n) == 0.0 for n in unsupported)
 

@@ -50,8 +50,12 @@ def test_map_writes_a_mapping_that_loads_and_explains_the_latents(trained):
     ds, head = trained
     res = facerig("map", str(ds), "--head", str(head))
     assert res.returncode == 0, res.stderr
-    assert "mouth: coefficients -> latents R^2" in res.stdout and f"-> {head / FILE_NAME}" in res.stdout
+    assert "coefficients -> latents R^2" in res.stdout and f"-> {head / FILE_NAME}" in res.stdout
     saved = json.loads((head / FILE_NAME).read_text())
+    # each region reads its own part of the face: a blink never moves the mouth, nor a smile's pucker the lids
+    inputs = {r: m["to_latents"]["inputs"] for r, m in saved["regions"].items()}
+    assert "jawOpen" in inputs["mouth"] and not [n for n in inputs["mouth"] if n.startswith(("eye", "brow"))]
+    assert "eyeBlinkLeft" in inputs["eyes"] and "jawOpen" not in inputs["eyes"]
     assert saved["fit"]["samples"] == 24
     mapping = load_mapping(head / FILE_NAME)
     samples = dataset_samples(ds, head)

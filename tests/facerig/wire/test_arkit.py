@@ -153,6 +153,18 @@ def _curved_samples(n, seed=0):
     return c, {"mouth": z + rng.normal(0, 0.01, z.shape)}
 
 
+def test_each_built_in_region_is_fitted_on_its_own_part_of_the_face():
+    from facerig.control.calibration import SUPPORTED
+
+    eyes, mouth = am.region_inputs("eyes", SUPPORTED), am.region_inputs("mouth", SUPPORTED)
+    assert {"eyeBlinkLeft", "eyeLookUpRight", "browInnerUp", "mouthSmileLeft"} <= set(eyes)
+    assert not {"jawOpen", "mouthPucker", "mouthFrownLeft"} & set(eyes)
+    assert {"jawOpen", "mouthSmileLeft", "mouthFrownRight", "mouthPressLeft", "mouthPucker"} <= set(mouth)
+    assert not [n for n in mouth if n.startswith(("eye", "brow"))]
+    assert am.region_inputs("nose", SUPPORTED) == list(SUPPORTED)  # a region the table does not know: all
+    assert am.region_inputs("eyes", SUPPORTED, {"eyes": ("eyeBlink",)}) == ["eyeBlinkLeft", "eyeBlinkRight"]
+
+
 def test_the_kernel_fits_what_the_affine_map_cannot_and_the_file_keeps_it(tmp_path):
     c, z = _curved_samples(300)
     inputs = {"mouth": ["eyeBlinkLeft", "jawOpen"]}
