@@ -13,7 +13,9 @@ stamped with its presentation time, as a camera stamps its frames, so the latenc
 the rendered frame: a ZeroMQ subscriber's receive time of the first frame whose ``control_seq`` names a
 capture frame minus that frame's stamp (``control_t``).  The render rate is the subscriber's received
 frames per second.  The capture rate, drops and per-stage times come from ``/facerig/status``.  The load
-average before and after each run goes in the report (the machine is shared).
+average before and after each run goes in the report (the machine is shared), and over the measured
+seconds (from /proc): the share of all CPUs busy and stolen by the hypervisor, and how many cores the
+server and its capture process used (and the server alone: the render loop, its GL and receive threads), so that a slow run can be told from a busy machine.
 
 Quality (with ``--quality-*``): a head trained on the first part of a clip (its dataset's train split),
 driven with the rest (frames from ``--quality-from``) through the live pipeline in both modes, in this
@@ -50,6 +52,48 @@ def _free_port() -> int:
     from facerig.runtime.netutil import free_port
 
     return free_port()
+
+
+def _system_ticks() -> tuple[int, int, int] | None:
+    """(all, idle + iowait, steal) clock ticks of every CPU since boot, from /proc/stat (None off Linux)."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return sum(fields[:8]), fields[3] + fields[4], fields[7] if len(fields) > 7 else 0
+
+
+def _tree_cpu_s(pid: int, children: bool = True) -> float | None:
+    """CPU seconds (user + system) of process ``pid`` and (``children``) its live descendants, from /proc
+    (None off Linux)."""
+    total, todo, hz = 0.0, [pid], os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    try:
+        while todo:
+            p = todo.pop()
+            stat = Path(f"/proc/{p}/stat").read_text()
+            fields = stat[stat.rindex(")") + 2 :].split()
+            total += (int(fields[11]) + int(fields[12])) / hz
+            for task in Path(f"/proc/{p}/task").iterdir() if children else ():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+    except (OSError, ValueError):
+        return None if total == 0 else total
+    return total
+
+
+def _cpu_use(t0: tuple[int, int, int] | None, t1: tuple[int, int, int] | None, serve0: float | None,
+             serve1: float | None, seconds: float, render0: float | None = None,
+             render1: float | None = None) -> dict[str, Any]:
+    """What the machine's CPUs did over a run: busy and stolen (by the hypervisor) shares of all of them, and
+    how many cores the server with its capture process, and the server alone (the render loop), used."""
+    out: dict[str, Any] = {}
+    if t0 and t1 and t1[0] > t0[0]:
+        span = t1[0] - t0[0]
+        out["cpu_busy_pct"] = round(100.0 * (span - (t1[1] - t0[1]) - (t1[2] - t0[2])) / span, 1)
+        out["cpu_steal_pct"] = round(100.0 * (t1[2] - t0[2]) / span, 1)
+    for key, a, b in (("serve_cores", serve0, serve1), ("render_cores", render0, render1)):
+        if a is not None and b is not None and seconds > 0:
+            out[key] = round((b - a) / seconds, 2)
+    return out
 
 
 def speed_run(head: Path | None, clip: Path | None, mode: str | None, seconds: float) -> dict[str, Any]:
@@ -102,7 +146,9 @@ def speed_run(head: Path | None, clip: Path | None, mode: str | None, seconds: f
             sub.recv_multipart()
         received, latency = [], []
         last_seq = None
-        end = time.monotonic() + seconds
+        ticks0, serve0, t0 = _system_ticks(), _tree_cpu_s(proc.pid), time.monotonic()
+        render0 = _tree_cpu_s(proc.pid, children=False)
+        end = t0 + seconds
         while time.monotonic() < end:
             if not sub.poll(100):
                 continue
@@ -114,6 +160,8 @@ def speed_run(head: Path | None, clip: Path | None, mode: str | None, seconds: f
                 if last_seq is not None:
                     latency.append((now - float(header["control_t"])) * 1e3)
                 last_seq = cs
+        cpu = _cpu_use(ticks0, _system_ticks(), serve0, _tree_cpu_s(proc.pid), time.monotonic() - t0, render0,
+                       _tree_cpu_s(proc.pid, children=False))
         st = status() or {}
     finally:
         sub.close(0)
@@ -121,7 +169,7 @@ def speed_run(head: Path | None, clip: Path | None, mode: str | None, seconds: f
     fps = (len(received) - 1) / max(received[-1] - received[0], 1e-9) if len(received) > 1 else 0.0
     out: dict[str, Any] = {"mode": mode or "off", "render_fps": round(fps, 2), "frames": len(received),
                            "late_frames": st.get("late_frames"), "load_before": [round(x, 2) for x in load_before],
-                           "load_after": [round(x, 2) for x in os.getloadavg()]}
+                           "load_after": [round(x, 2) for x in os.getloadavg()], **cpu}
     cap = st.get("sources", {}).get("capture")
     if cap:
         out.update({
@@ -225,13 +273,16 @@ def quality_variants(head: Path) -> dict[str, Any]:
 
 def _markdown(report: dict[str, Any]) -> str:
     lines = ["# Live capture campaign", "", f"machine: {report['machine']}", "",
-             "| run | render fps | capture Hz | latency p50 / p90 ms | stages p50 ms | source drops | load before / after |",
-             "|---|---|---|---|---|---|---|"]
+             "| run | render fps | late frames | capture Hz | latency p50 / p90 ms | stages p50 ms | source drops | "
+             "load before / after | CPU busy / stolen % | cores: serve (render) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in report["speed"]:
         stages = ", ".join(f"{k} {v:.1f}" for k, v in (r.get("stages_ms_p50") or {}).items())
-        lines.append(f"| {r['mode']} | {r['render_fps']} | {r.get('capture_hz', '-')} | {r.get('latency_ms_p50', '-')} / "
-                     f"{r.get('latency_ms_p90', '-')} | {stages or '-'} | {r.get('source_dropped', '-')} | "
-                     f"{r['load_before'][0]} / {r['load_after'][0]} |")
+        lines.append(f"| {r['mode']} | {r['render_fps']} | {r.get('late_frames', '-')} | {r.get('capture_hz', '-')} | "
+                     f"{r.get('latency_ms_p50', '-')} / {r.get('latency_ms_p90', '-')} | {stages or '-'} | "
+                     f"{r.get('source_dropped', '-')} | {r['load_before'][0]} / {r['load_after'][0]} | "
+                     f"{r.get('cpu_busy_pct', '-')} / {r.get('cpu_steal_pct', '-')} | {r.get('serve_cores', '-')} "
+                     f"({r.get('render_cores', '-')}) |")
     q = report.get("quality")
     if q:
         lines += ["", f"quality: {q['head']} driven by {q['clip']} frames {q['frames']} (the live tracker warmed "
