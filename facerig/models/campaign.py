@@ -245,6 +245,7 @@ def clip_rows(clip: Clip, dataset: Path, trained: dict[tuple[str, str], dict[str
             per_model[model] = {
                 "texture_mae": r["texture_mae"], "psnr": r["psnr"], "ssim": r["ssim"],
                 "geometry_mad": r["geometry_mad"], "mean_patch_mae": r.get("mean_patch_mae", {}),
+                "blended_mae": r.get("blended_mae", {}), "mean_patch_blended_mae": r.get("mean_patch_blended_mae", {}),
                 "sharpness": r.get("sharpness", {}), "sharpness_score": r.get("sharpness_score", {}),
                 "interpolation_score": r.get("interpolation_score"), "latent_dim": summary.get("latent_dim"),
                 "training_seconds": summary.get("seconds"), "resumed_from_epoch": summary.get("resumed_from_epoch"),
@@ -257,7 +258,7 @@ def clip_rows(clip: Clip, dataset: Path, trained: dict[tuple[str, str], dict[str
         elif frames < JUDGE_MIN_FRAMES:
             judged, why = False, f"{frames} frames < {JUDGE_MIN_FRAMES}"
         regions[region] = {"judged": judged, "not_judged_because": why, "models": per_model,
-                           "checks": verdicts(per_model, mean_val)}
+                           "checks": verdicts(per_model, mean_val), "reported": reported(per_model)}
     return {"clip": clip.name, "dataset": str(dataset), "frames": frames, "texture_size": manifest.texture_size,
             "regions": regions}
 
@@ -290,6 +291,13 @@ def verdicts(models: dict[str, Any], mean_val: float | None) -> dict[str, dict[s
     }
 
 
+def reported(models: dict[str, Any]) -> dict[str, float | None]:
+    """Beside the verdicts, not judged: the VAE's val MAE over PCA-20D's after the compositor's Poisson blend
+    into each frame's own surroundings (:func:`facerig.models.evaluation.blended_mae`)."""
+    vae, pca = (models.get(m, {}).get("blended_mae", {}).get("val") for m in ("vae", "pca"))
+    return {"vae_vs_pca_blended": None if vae is None or pca is None or pca <= 0 else vae / pca}
+
+
 def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
     """OUT/campaign.md: the metrics table, the verdicts table, the figures."""
     def pair(d: dict | None, spec: str, scale: float = 1.0) -> str:
@@ -303,12 +311,12 @@ def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
            f"the score |ratio - 1|, lower is better); interpolation score: mean MAE of decodes between closed and "
            f"open training frames to their nearest training patch (lower is better). Definitions: docs/models.md.",
            "", "## Metrics", "",
-           "| clip | frames | region | model | texture MAE | PSNR (dB) | SSIM | geometry MAD (mm) | mean-patch MAE "
-           "| sharpness | sharpness score | interpolation score | training (s) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| clip | frames | region | model | texture MAE | blended MAE | PSNR (dB) | SSIM | geometry MAD (mm) "
+           "| mean-patch MAE | mean-patch blended | sharpness | sharpness score | interpolation score | training (s) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         if "error" in row:
-            out.append(f"| {row['clip']} | - | - | - | failed: {row['error']} | | | | | | | | |")
+            out.append(f"| {row['clip']} | - | - | - | failed: {row['error']} | | | | | | | | | | |")
             continue
         for region, reg in row["regions"].items():
             for model, m in reg["models"].items():
@@ -316,17 +324,20 @@ def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
                 resumed = " (resumed)" if m.get("resumed_from_epoch") else ""
                 name = f"{model}-{m['latent_dim']}D" if m.get("latent_dim") else model
                 out.append(f"| {row['clip']} | {row['frames']} | {region} | {name} | {pair(m['texture_mae'], '.4f')} | "
-                           f"{pair(m['psnr'], '.2f')} | {pair(m['ssim'], '.4f')} | "
+                           f"{pair(m.get('blended_mae'), '.4f')} | {pair(m['psnr'], '.2f')} | {pair(m['ssim'], '.4f')} | "
                            f"{pair(m['geometry_mad'], '.4f', 1000.0)} | {pair(m['mean_patch_mae'], '.4f')} | "
+                           f"{pair(m.get('mean_patch_blended_mae'), '.4f')} | "
                            f"{pair(m['sharpness'], '.3f')} | {pair(m['sharpness_score'], '.3f')} | "
                            f"{_num(m['interpolation_score'], '.4f')} | {_num(secs, '.0f')}{resumed} |")
     out += ["", "## Verdicts", "",
             f"Judged: mean-patch val MAE >= {JUDGE_MIN_MEAN_PATCH} and >= {JUDGE_MIN_FRAMES} frames. Checks (val "
             f"split): VAE texture MAE <= {VAE_VS_PCA}x PCA-20D's and <= {VAE_VS_MEAN}x the mean patch's; VAE "
-            f"sharpness score lower than PCA's and GPLVM's; VAE interpolation score lower than PCA's.", "",
+            f"sharpness score lower than PCA's and GPLVM's; VAE interpolation score lower than PCA's. Reported "
+            f"beside, not judged: VAE / PCA val MAE after the compositor's Poisson blend into each frame's own "
+            f"surroundings (blended MAE).", "",
             "| clip | region | judged | VAE / PCA MAE | VAE / mean-patch MAE | sharpness score VAE, PCA, GPLVM "
-            "| interpolation score VAE, PCA |",
-            "|---|---|---|---|---|---|---|"]
+            "| interpolation score VAE, PCA | VAE / PCA blended MAE |",
+            "|---|---|---|---|---|---|---|---|"]
     for row in rows:
         if "error" in row:
             continue
@@ -335,7 +346,8 @@ def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
             judged = "yes" if reg["judged"] else f"no ({reg['not_judged_because']})"
             out.append(f"| {row['clip']} | {region} | {judged} | {_check(c['vae_vs_pca'], '.2f')} | "
                        f"{_check(c['vae_vs_mean_patch'], '.2f')} | {_check(c['sharper_than_pca_and_gplvm'], '.3f')} | "
-                       f"{_check(c['interpolates_better_than_pca'], '.4f')} |")
+                       f"{_check(c['interpolates_better_than_pca'], '.4f')} | "
+                       f"{_num(reg.get('reported', {}).get('vae_vs_pca_blended'), '.2f')} |")
     figs = {row["clip"]: sorted((st.out / row["clip"] / _FIG_DIR).glob("*.png"), key=_figure_order)
             for row in rows if "error" not in row}
     if any(figs.values()):

@@ -15,6 +15,15 @@ and the reconstruction is compared with the frame:
   ``skimage.metrics.structural_similarity(..., gaussian_weights=True, use_sample_covariance=False,
   data_range=1, channel_axis=-1)``, but it also accepts patches smaller than the 11-texel window.
 
+and beside the texture MAE what the compositor shows of it:
+
+- ``blended_mae``: the texture MAE after the Poisson blend the compositor applies (§5.2), into the
+  frame's own surroundings: the reconstruction's gradients inside, the true patch's outermost ring as the
+  border, compared over the texels inside the ring (:func:`blended_mae`).  A model that misses only the
+  smooth shading of a held-out frame (the head turned in the room's light) scores near 0 here, since the
+  blend takes the shading from the border; ``mean_patch_blended_mae`` is the same for the mean training
+  patch;
+
 and two measures of what the paper claims for its VAE (sharper than PCA and the GPLVM; no ghosting when
 interpolating):
 
@@ -154,6 +163,25 @@ def sharpness_ratio(reconstructions: np.ndarray, truths: np.ndarray) -> float | 
     return finite_or_none(float(rec / gt)) if gt > 0 else None
 
 
+def blended_mae(reconstructions: np.ndarray, truths: np.ndarray) -> np.ndarray:
+    """Per frame texture MAE of the reconstruction after the compositor's Poisson blend into the frame's
+    own surroundings -> (N,): the reconstruction's gradients inside, the true patch's outermost ring as
+    the border (:class:`facerig.compose.texblend.TextureBlender`, its exact ``dst`` solve), compared with
+    the truth over the texels inside the ring.  What a viewer sees of the model's error where the head
+    around the region matched the frame: shading the blend takes from the border counts for nothing."""
+    from facerig.compose.texblend import TextureBlender
+
+    rec, gt = _pair(reconstructions, truths)
+    n, h, w, _ = gt.shape
+    if h < 3 or w < 3:
+        return np.zeros(n)
+    out = np.empty(n)
+    for i in range(n):
+        blended = TextureBlender(gt[i], (0, 0, w, h)).blend(rec[i].astype(np.float32))
+        out[i] = np.abs(blended[1:-1, 1:-1] - gt[i, 1:-1, 1:-1]).mean()
+    return out
+
+
 def nearest_patches(queries: np.ndarray, references_u8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For each (M, H, W, 3) query in [0, 1] the index of the nearest (N, H, W, 3) 8-bit reference patch
     by texture MAE, and that MAE -> ((M,) int, (M,) float).
@@ -204,8 +232,9 @@ def split_metrics(model, patches_u8: np.ndarray, vertices: np.ndarray, metres_pe
     frame count."""
     n = len(patches_u8)
     if n == 0:
-        return {"frames": 0, **{m: None for m in METRICS}, "sharpness": None}
+        return {"frames": 0, **{m: None for m in METRICS}, "sharpness": None, "blended_mae": None}
     sums = dict.fromkeys(METRICS, 0.0)
+    blended = 0.0
     grad_rec = grad_gt = 0.0
     for s in range(0, n, _BATCH):
         gt_p = np.asarray(patches_u8[s : s + _BATCH], np.float32) / 255.0
@@ -215,10 +244,12 @@ def split_metrics(model, patches_u8: np.ndarray, vertices: np.ndarray, metres_pe
         sums["texture_mae"] += float(texture_mae(rec_p, gt_p).sum())
         sums["psnr"] += float(psnr(rec_p, gt_p).sum())
         sums["ssim"] += float(ssim(rec_p, gt_p).sum())
+        blended += float(blended_mae(rec_p, gt_p).sum())
         grad_rec += float(gradient_magnitude(rec_p).sum())
         grad_gt += float(gradient_magnitude(gt_p).sum())
     sharp = finite_or_none(grad_rec / grad_gt) if grad_gt > 0 else None
-    return {"frames": n, **{m: finite_or_none(sums[m] / n) for m in METRICS}, "sharpness": sharp}
+    return {"frames": n, **{m: finite_or_none(sums[m] / n) for m in METRICS}, "sharpness": sharp,
+            "blended_mae": finite_or_none(blended / n)}
 
 
 def interpolation_pairs(patches_u8: np.ndarray, pairs: int = INTERP_PAIRS) -> list[tuple[int, int]]:
@@ -315,7 +346,8 @@ def check_dataset(head, dataset_dir: str | Path, allow_other_head: bool = False)
 def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow_other_head: bool = False
              ) -> dict[str, dict[str, Any]]:
     """SPEC §1 ``facerig eval --json``: ``{REGION: {"model", "geometry_mad": {"train", "val"}, ...}}``, with
-    ``frames``, ``mean_patch_mae``, ``sharpness`` and ``sharpness_score`` per split, ``interpolation_score``
+    ``frames``, ``mean_patch_mae``, ``blended_mae``, ``mean_patch_blended_mae``, ``sharpness`` and
+    ``sharpness_score`` per split, ``interpolation_score``
     and ``interpolation`` (see the module's docstring) beside."""
     from facerig.capture.dataset import load_region_frames
 
@@ -346,6 +378,8 @@ def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow
             entry[m] = {s: per_split[s][m] for s in SPLITS}
         entry["frames"] = {s: per_split[s]["frames"] for s in SPLITS}
         entry["mean_patch_mae"] = mean_patch_mae(split_patches)
+        entry["blended_mae"] = {s: per_split[s]["blended_mae"] for s in SPLITS}
+        entry["mean_patch_blended_mae"] = mean_patch_mae(split_patches, blended=True)
         entry["sharpness"] = {s: per_split[s]["sharpness"] for s in SPLITS}
         entry["sharpness_score"] = {s: None if entry["sharpness"][s] is None else abs(entry["sharpness"][s] - 1.0)
                                     for s in SPLITS}
@@ -358,11 +392,12 @@ def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow
     return results
 
 
-def mean_patch_mae(patches: dict[str, np.ndarray]) -> dict[str, float | None]:
+def mean_patch_mae(patches: dict[str, np.ndarray], blended: bool = False) -> dict[str, float | None]:
     """Texture MAE of always answering the mean training patch: the floor a model has to beat.
 
     A model whose ``texture_mae`` is near this has not learnt the region's variation, however close its
-    number looks to the paper's.
+    number looks to the paper's.  ``blended``: the same after the Poisson blend into each frame's own
+    surroundings (:func:`blended_mae`).
     """
     train = patches.get("train")
     if train is None or not len(train):
@@ -374,8 +409,14 @@ def mean_patch_mae(patches: dict[str, np.ndarray]) -> dict[str, float | None]:
         if p is None or not len(p) or p.shape[1:] != train.shape[1:]:
             out[split] = None
             continue
-        total = sum(float(np.abs(p[i : i + 64].astype(np.float64) / 255.0 - mean).sum()) for i in range(0, len(p), 64))
-        out[split] = total / p.size
+        total = 0.0
+        for i in range(0, len(p), 64):
+            gt = p[i : i + 64].astype(np.float64) / 255.0
+            if blended:
+                total += float(blended_mae(np.broadcast_to(mean, gt.shape), gt).sum())
+            else:
+                total += float(np.abs(gt - mean).sum()) / gt[0].size
+        out[split] = total / len(p)
     return out
 
 
@@ -390,7 +431,7 @@ def format_table(results: dict[str, dict[str, Any]] | Sequence[tuple[str, dict[s
     if isinstance(results, dict):
         results = [("", results)]
     header = ["region", "model", "split", "geometry MAD (m)", "texture MAE", "PSNR (dB)", "SSIM",
-              "mean-patch MAE", "sharpness", "sharpness score", "interpolation score",
+              "mean-patch MAE", "blended MAE", "mean-patch blended", "sharpness", "sharpness score", "interpolation score",
               "paper VAE geometry (m)", "paper VAE texture"]
     rows = []
     for label, res in results:
@@ -404,6 +445,8 @@ def format_table(results: dict[str, dict[str, Any]] | Sequence[tuple[str, dict[s
                              _fmt(entry["texture_mae"][split], ".4f"), _fmt(entry["psnr"][split], ".2f"),
                              _fmt(entry["ssim"][split], ".4f"),
                              _fmt(entry.get("mean_patch_mae", {}).get(split), ".4f"),
+                             _fmt(entry.get("blended_mae", {}).get(split), ".4f"),
+                             _fmt(entry.get("mean_patch_blended_mae", {}).get(split), ".4f"),
                              _fmt(entry.get("sharpness", {}).get(split), ".3f"),
                              _fmt(entry.get("sharpness_score", {}).get(split), ".3f"),
                              _fmt(entry.get("interpolation_score") if split == "train" else None, ".4f"),

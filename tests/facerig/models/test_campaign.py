@@ -54,6 +54,8 @@ def test_a_campaign_trains_every_model_evaluates_and_writes_the_tables(ran):
     assert set(mouth["checks"]) == {"vae_vs_pca", "vae_vs_mean_patch", "sharper_than_pca_and_gplvm",
                                     "interpolates_better_than_pca"}
     assert all(c["pass"] in (True, False) for c in mouth["checks"].values())
+    blended = {m: mouth["models"][m]["blended_mae"]["val"] for m in ("vae", "pca")}
+    assert mouth["reported"]["vae_vs_pca_blended"] == pytest.approx(blended["vae"] / blended["pca"])
     md = (out / "campaign.md").read_text()
     assert "## Metrics" in md and "## Verdicts" in md and "| clip_d1 | 20 | mouth | vae-2D |" in md
     assert "(clip_d1/figures/sharpness.png)" in md and "interpolation_nearest_mouth" in md

@@ -184,6 +184,22 @@ def test_metrics_of_a_constant_offset():
     np.testing.assert_allclose(geometry_mad(v + 2.0, v, 0.001), 0.002)  # 2 mm in metres
 
 
+def test_the_blended_error_drops_smooth_shading_and_keeps_detail():
+    from facerig.models.evaluation import blended_mae
+
+    rng = np.random.default_rng(3)
+    truth = rng.uniform(0.3, 0.7, (2, 20, 30, 3))
+    yy, xx = np.mgrid[0:20, 0:30]
+    shading = (0.002 * xx + 0.003 * yy)[None, :, :, None]  # a linear ramp: harmonic, all from the border
+    np.testing.assert_allclose(texture_mae(truth + shading, truth), shading.mean(), rtol=1e-6)
+    assert blended_mae(truth + shading, truth).max() < 1e-5
+    blob = np.zeros_like(truth)
+    blob[:, 8:12, 12:18] = 0.2  # detail the model got wrong: the blend keeps it
+    raw = texture_mae(truth + blob, truth)
+    assert np.all(blended_mae(truth + blob, truth) > 0.5 * raw)
+    np.testing.assert_array_equal(blended_mae(truth[:, :2], truth[:, :2]), 0.0)  # no inside: nothing to show
+
+
 def test_ssim_matches_scikit_image_and_handles_tiny_patches():
     metrics = pytest.importorskip("skimage.metrics")
     rng = np.random.default_rng(1)
@@ -326,7 +342,7 @@ def test_evaluate_perfect_model_and_json_shape(tmp_path):
     assert set(res) == {"eyes"}
     entry = res["eyes"]
     assert entry["model"] == "lookup"
-    for metric in ("geometry_mad", "texture_mae", "psnr", "ssim"):
+    for metric in ("geometry_mad", "texture_mae", "psnr", "ssim", "blended_mae", "mean_patch_blended_mae"):
         assert set(entry[metric]) == {"train", "val"}
     assert entry["frames"] == {"train": N_TRAIN, "val": N_VAL}
     for split in ("train", "val"):
@@ -334,6 +350,7 @@ def test_evaluate_perfect_model_and_json_shape(tmp_path):
         assert entry["texture_mae"][split] == 0.0
         assert entry["psnr"][split] == PSNR_CAP
         assert entry["ssim"][split] == pytest.approx(1.0)
+        assert entry["blended_mae"][split] == pytest.approx(0.0, abs=1e-6)
     json.dumps(res, allow_nan=False)
 
 
@@ -344,6 +361,8 @@ def test_evaluate_known_offset(tmp_path):
         assert entry["texture_mae"][split] == pytest.approx(0.05, abs=1e-6)
         assert entry["psnr"][split] == pytest.approx(20 * np.log10(1 / 0.05), abs=1e-3)
         assert entry["geometry_mad"][split] == pytest.approx(0.001, rel=1e-5)  # 1 mm, metres_per_unit 0.001
+        assert entry["blended_mae"][split] < 0.1 * entry["texture_mae"][split]  # an offset the blend removes
+        assert 0 < entry["mean_patch_blended_mae"][split] < 1  # random frames: the blend does not explain them
 
 
 def test_evaluate_refuses_a_dataset_from_another_head(tmp_path):
