@@ -15,7 +15,8 @@ capture frame minus that frame's stamp (``control_t``).  The render rate is the 
 frames per second.  The capture rate, drops and per-stage times come from ``/facerig/status``.  The load
 average before and after each run goes in the report (the machine is shared), and over the measured
 seconds (from /proc): the share of all CPUs busy and stolen by the hypervisor, and how many cores the
-server and its capture process used (and the server alone: the render loop, its GL and receive threads), so that a slow run can be told from a busy machine.
+server and its capture process used (and the server alone: the render loop, its GL and receive
+threads), so that a slow run can be told from a busy machine.
 
 Quality (with ``--quality-*``): a head trained on the first part of a clip (its dataset's train split),
 driven with the rest (frames from ``--quality-from``) through the live pipeline in both modes, in this
@@ -64,19 +65,22 @@ def _system_ticks() -> tuple[int, int, int] | None:
 
 
 def _tree_cpu_s(pid: int, children: bool = True) -> float | None:
-    """CPU seconds (user + system) of process ``pid`` and (``children``) its live descendants, from /proc
-    (None off Linux)."""
-    total, todo, hz = 0.0, [pid], os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-    try:
-        while todo:
-            p = todo.pop()
+    """CPU seconds (user + system) of process ``pid`` and (``children``) its live descendants, from /proc;
+    None where ``pid`` cannot be read (gone, or not Linux).  A descendant that ends while it is read is
+    left out."""
+    hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
             stat = Path(f"/proc/{p}/stat").read_text()
             fields = stat[stat.rindex(")") + 2 :].split()
             total += (int(fields[11]) + int(fields[12])) / hz
             for task in Path(f"/proc/{p}/task").iterdir() if children else ():
                 todo += [int(c) for c in (task / "children").read_text().split()]
-    except (OSError, ValueError):
-        return None if total == 0 else total
+        except (OSError, ValueError):
+            if p == pid:
+                return None
     return total
 
 
