@@ -162,6 +162,9 @@ class Server:
                                         calibration=self.calibration)
             if self.show is not None:
                 self.show.start()
+            # A status with every key before any controller can be asked for it (a client that asks as soon
+            # as the port answers gets the show and its sources, not {}); refreshed once they are all up.
+            self._update_status()
             for key, (group, plugin) in ENDPOINTS.items():
                 value = getattr(cfg.endpoints, key)
                 if value == "none" or plugin is None:
@@ -193,6 +196,7 @@ class Server:
                     sink = cls(inst.endpoint, topology, cfg.sinks.queue_size,
                                self._arkit_opts(cls, {**sink_opts, **inst.options}))
                 self._start_sink(sink)
+            self._update_status()
             exposed = exposed_endpoints(cfg.endpoints)
             if exposed:
                 log.warning("listening beyond loopback: %s: other machines can drive the face or read its "

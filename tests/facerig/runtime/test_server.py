@@ -61,6 +61,15 @@ def test_frames_echo_the_control_message_and_reach_every_sink(server, synthetic_
     assert [f.seq for f in sink.frames] == [frame.seq, frame2.seq]
 
 
+def test_the_status_has_every_key_before_the_first_frame(server):
+    # A client may ask as soon as a controller's port answers, before the render loop has run: it gets the
+    # whole status (no frames yet), never an empty one.
+    st = server.status()
+    assert st["frames"] == 0 and st["late_frames"] == 0
+    assert {"sources", "sinks", "show", "mixer", "latents", "decode"} <= set(st)
+    assert set(st["latents"]) == {"eyes", "mouth"}
+
+
 def test_status_reports_counts(server):
     server.run(frames=3)
     st = server.status()
