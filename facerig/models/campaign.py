@@ -246,6 +246,7 @@ def clip_rows(clip: Clip, dataset: Path, trained: dict[tuple[str, str], dict[str
                 "texture_mae": r["texture_mae"], "psnr": r["psnr"], "ssim": r["ssim"],
                 "geometry_mad": r["geometry_mad"], "mean_patch_mae": r.get("mean_patch_mae", {}),
                 "blended_mae": r.get("blended_mae", {}), "mean_patch_blended_mae": r.get("mean_patch_blended_mae", {}),
+                "nearest_training_mae": r.get("nearest_training_mae", {}),
                 "sharpness": r.get("sharpness", {}), "sharpness_score": r.get("sharpness_score", {}),
                 "interpolation_score": r.get("interpolation_score"), "latent_dim": summary.get("latent_dim"),
                 "training_seconds": summary.get("seconds"), "resumed_from_epoch": summary.get("resumed_from_epoch"),
@@ -292,10 +293,21 @@ def verdicts(models: dict[str, Any], mean_val: float | None) -> dict[str, dict[s
 
 
 def reported(models: dict[str, Any]) -> dict[str, float | None]:
-    """Beside the verdicts, not judged: the VAE's val MAE over PCA-20D's after the compositor's Poisson blend
-    into each frame's own surroundings (:func:`facerig.models.evaluation.blended_mae`)."""
-    vae, pca = (models.get(m, {}).get("blended_mae", {}).get("val") for m in ("vae", "pca"))
-    return {"vae_vs_pca_blended": None if vae is None or pca is None or pca <= 0 else vae / pca}
+    """Beside the verdicts, not judged, over PCA-20D's val MAE: the VAE's after the compositor's Poisson blend
+    into each frame's own surroundings (:func:`facerig.models.evaluation.blended_mae`), and the nearest
+    training patch's (:func:`facerig.models.evaluation.nearest_training_mae`): above the 1.25 limit, a model
+    that gave back every training frame exactly would still fail there."""
+    def val(model: str, key: str) -> float | None:
+        return models.get(model, {}).get(key, {}).get("val")
+
+    def ratio(a: float | None, b: float | None) -> float | None:
+        return None if a is None or b is None or b <= 0 else a / b
+
+    pca = val("pca", "texture_mae")
+    nearest = next((m["nearest_training_mae"].get("val") for m in models.values()
+                    if m.get("nearest_training_mae", {}).get("val") is not None), None)
+    return {"vae_vs_pca_blended": ratio(val("vae", "blended_mae"), val("pca", "blended_mae")),
+            "nearest_training_vs_pca": ratio(nearest, pca)}
 
 
 def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
@@ -312,11 +324,11 @@ def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
            f"open training frames to their nearest training patch (lower is better). Definitions: docs/models.md.",
            "", "## Metrics", "",
            "| clip | frames | region | model | texture MAE | blended MAE | PSNR (dB) | SSIM | geometry MAD (mm) "
-           "| mean-patch MAE | mean-patch blended | sharpness | sharpness score | interpolation score | training (s) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| mean-patch MAE | mean-patch blended | nearest training | sharpness | sharpness score | interpolation score | training (s) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         if "error" in row:
-            out.append(f"| {row['clip']} | - | - | - | failed: {row['error']} | | | | | | | | | | |")
+            out.append(f"| {row['clip']} | - | - | - | failed: {row['error']} | | | | | | | | | | | |")
             continue
         for region, reg in row["regions"].items():
             for model, m in reg["models"].items():
@@ -327,6 +339,7 @@ def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
                            f"{pair(m.get('blended_mae'), '.4f')} | {pair(m['psnr'], '.2f')} | {pair(m['ssim'], '.4f')} | "
                            f"{pair(m['geometry_mad'], '.4f', 1000.0)} | {pair(m['mean_patch_mae'], '.4f')} | "
                            f"{pair(m.get('mean_patch_blended_mae'), '.4f')} | "
+                           f"{_num(m.get('nearest_training_mae', {}).get('val'), '.4f')} | "
                            f"{pair(m['sharpness'], '.3f')} | {pair(m['sharpness_score'], '.3f')} | "
                            f"{_num(m['interpolation_score'], '.4f')} | {_num(secs, '.0f')}{resumed} |")
     out += ["", "## Verdicts", "",
@@ -334,10 +347,11 @@ def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
             f"split): VAE texture MAE <= {VAE_VS_PCA}x PCA-20D's and <= {VAE_VS_MEAN}x the mean patch's; VAE "
             f"sharpness score lower than PCA's and GPLVM's; VAE interpolation score lower than PCA's. Reported "
             f"beside, not judged: VAE / PCA val MAE after the compositor's Poisson blend into each frame's own "
-            f"surroundings (blended MAE).", "",
+            f"surroundings (blended MAE), and the nearest training patch's val MAE over PCA-20D's (above "
+            f"{VAE_VS_PCA}, a model that gave back every training frame exactly would still fail the first check).", "",
             "| clip | region | judged | VAE / PCA MAE | VAE / mean-patch MAE | sharpness score VAE, PCA, GPLVM "
-            "| interpolation score VAE, PCA | VAE / PCA blended MAE |",
-            "|---|---|---|---|---|---|---|---|"]
+            "| interpolation score VAE, PCA | VAE / PCA blended MAE | nearest training / PCA MAE |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         if "error" in row:
             continue
@@ -347,7 +361,8 @@ def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
             out.append(f"| {row['clip']} | {region} | {judged} | {_check(c['vae_vs_pca'], '.2f')} | "
                        f"{_check(c['vae_vs_mean_patch'], '.2f')} | {_check(c['sharper_than_pca_and_gplvm'], '.3f')} | "
                        f"{_check(c['interpolates_better_than_pca'], '.4f')} | "
-                       f"{_num(reg.get('reported', {}).get('vae_vs_pca_blended'), '.2f')} |")
+                       f"{_num(reg.get('reported', {}).get('vae_vs_pca_blended'), '.2f')} | "
+                       f"{_num(reg.get('reported', {}).get('nearest_training_vs_pca'), '.2f')} |")
     figs = {row["clip"]: sorted((st.out / row["clip"] / _FIG_DIR).glob("*.png"), key=_figure_order)
             for row in rows if "error" not in row}
     if any(figs.values()):

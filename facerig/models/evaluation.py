@@ -23,6 +23,12 @@ and beside the texture MAE what the compositor shows of it:
   smooth shading of a held-out frame (the head turned in the room's light) scores near 0 here, since the
   blend takes the shading from the border; ``mean_patch_blended_mae`` is the same for the mean training
   patch;
+- ``nearest_training_mae`` (val only; ``null`` on the training split, where it is 0): each val frame's texture
+  MAE to the training patch nearest to it, averaged.  It is what a model that reproduced every training
+  frame exactly, and nothing between them, would score on the held-out frames: a 2-D model can beat it
+  only by interpolating between training frames, while PCA-20D can also add up components.  It tells
+  apart a clip whose held-out frames show what the training frames show from one where they do not
+  (:func:`nearest_training_mae`);
 
 and two measures of what the paper claims for its VAE (sharper than PCA and the GPLVM; no ghosting when
 interpolating):
@@ -346,7 +352,8 @@ def check_dataset(head, dataset_dir: str | Path, allow_other_head: bool = False)
 def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow_other_head: bool = False
              ) -> dict[str, dict[str, Any]]:
     """SPEC §1 ``facerig eval --json``: ``{REGION: {"model", "geometry_mad": {"train", "val"}, ...}}``, with
-    ``frames``, ``mean_patch_mae``, ``blended_mae``, ``mean_patch_blended_mae``, ``sharpness`` and
+    ``frames``, ``mean_patch_mae``, ``blended_mae``, ``mean_patch_blended_mae``, ``nearest_training_mae``,
+    ``sharpness`` and
     ``sharpness_score`` per split, ``interpolation_score``
     and ``interpolation`` (see the module's docstring) beside."""
     from facerig.capture.dataset import load_region_frames
@@ -380,6 +387,7 @@ def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow
         entry["mean_patch_mae"] = mean_patch_mae(split_patches)
         entry["blended_mae"] = {s: per_split[s]["blended_mae"] for s in SPLITS}
         entry["mean_patch_blended_mae"] = mean_patch_mae(split_patches, blended=True)
+        entry["nearest_training_mae"] = nearest_training_mae(split_patches)
         entry["sharpness"] = {s: per_split[s]["sharpness"] for s in SPLITS}
         entry["sharpness_score"] = {s: None if entry["sharpness"][s] is None else abs(entry["sharpness"][s] - 1.0)
                                     for s in SPLITS}
@@ -420,6 +428,23 @@ def mean_patch_mae(patches: dict[str, np.ndarray], blended: bool = False) -> dic
     return out
 
 
+def nearest_training_mae(patches: dict[str, np.ndarray]) -> dict[str, float | None]:
+    """Mean over the val frames of the texture MAE to their nearest training patch (``train``: None).
+
+    The floor of a model that can only give back training frames: the held-out error that is left when
+    the val frames show something no training frame does.  Exact (every pair), in int16 differences of the
+    8-bit patches, one val frame at a time.
+    """
+    train, val = patches.get("train"), patches.get("val")
+    out: dict[str, float | None] = {"train": None, "val": None}
+    if train is None or val is None or not len(train) or not len(val) or val.shape[1:] != train.shape[1:]:
+        return out
+    flat = np.asarray(train, np.uint8).reshape(len(train), -1).astype(np.int16)
+    best = [int(np.abs(flat - np.asarray(v, np.int16).reshape(1, -1)).sum(1, dtype=np.int64).min()) for v in val]
+    out["val"] = float(np.mean(best)) / (255.0 * flat.shape[1])
+    return out
+
+
 # -- the table -------------------------------------------------------------------------------------------
 def _fmt(x: float | None, spec: str) -> str:
     return "-" if x is None else format(x, spec)
@@ -431,7 +456,7 @@ def format_table(results: dict[str, dict[str, Any]] | Sequence[tuple[str, dict[s
     if isinstance(results, dict):
         results = [("", results)]
     header = ["region", "model", "split", "geometry MAD (m)", "texture MAE", "PSNR (dB)", "SSIM",
-              "mean-patch MAE", "blended MAE", "mean-patch blended", "sharpness", "sharpness score", "interpolation score",
+              "mean-patch MAE", "blended MAE", "mean-patch blended", "nearest training", "sharpness", "sharpness score", "interpolation score",
               "paper VAE geometry (m)", "paper VAE texture"]
     rows = []
     for label, res in results:
@@ -447,6 +472,7 @@ def format_table(results: dict[str, dict[str, Any]] | Sequence[tuple[str, dict[s
                              _fmt(entry.get("mean_patch_mae", {}).get(split), ".4f"),
                              _fmt(entry.get("blended_mae", {}).get(split), ".4f"),
                              _fmt(entry.get("mean_patch_blended_mae", {}).get(split), ".4f"),
+                             _fmt(entry.get("nearest_training_mae", {}).get(split), ".4f"),
                              _fmt(entry.get("sharpness", {}).get(split), ".3f"),
                              _fmt(entry.get("sharpness_score", {}).get(split), ".3f"),
                              _fmt(entry.get("interpolation_score") if split == "train" else None, ".4f"),

@@ -56,6 +56,9 @@ def test_a_campaign_trains_every_model_evaluates_and_writes_the_tables(ran):
     assert all(c["pass"] in (True, False) for c in mouth["checks"].values())
     blended = {m: mouth["models"][m]["blended_mae"]["val"] for m in ("vae", "pca")}
     assert mouth["reported"]["vae_vs_pca_blended"] == pytest.approx(blended["vae"] / blended["pca"])
+    nearest = mouth["models"]["pca"]["nearest_training_mae"]["val"]
+    assert nearest > 0 and mouth["models"]["vae"]["nearest_training_mae"]["val"] == nearest  # the data's, not a model's
+    assert mouth["reported"]["nearest_training_vs_pca"] == pytest.approx(nearest / mouth["models"]["pca"]["texture_mae"]["val"])
     md = (out / "campaign.md").read_text()
     assert "## Metrics" in md and "## Verdicts" in md and "| clip_d1 | 20 | mouth | vae-2D |" in md
     assert "(clip_d1/figures/sharpness.png)" in md and "interpolation_nearest_mouth" in md

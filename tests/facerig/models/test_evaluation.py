@@ -200,6 +200,21 @@ def test_the_blended_error_drops_smooth_shading_and_keeps_detail():
     np.testing.assert_array_equal(blended_mae(truth[:, :2], truth[:, :2]), 0.0)  # no inside: nothing to show
 
 
+def test_the_nearest_training_patch_error_is_each_val_frames_closest_one():
+    from facerig.models.evaluation import nearest_training_mae
+
+    rng = np.random.default_rng(5)
+    train = rng.integers(40, 200, (6, 8, 10, 3)).astype(np.uint8)
+    seen = train[3].copy()  # a val frame the training frames show exactly
+    near = train[1].astype(np.int16)
+    near[:4] += 10  # another 10 levels off on half its texels from its nearest training frame, train[1]
+    val = np.stack([seen, near.astype(np.uint8)])
+    res = nearest_training_mae({"train": train, "val": val})
+    assert res["train"] is None
+    assert res["val"] == pytest.approx((0.0 + 5.0 / 255.0) / 2, rel=1e-9)
+    assert nearest_training_mae({"train": train, "val": val[:0]}) == {"train": None, "val": None}
+
+
 def test_ssim_matches_scikit_image_and_handles_tiny_patches():
     metrics = pytest.importorskip("skimage.metrics")
     rng = np.random.default_rng(1)
@@ -351,6 +366,8 @@ def test_evaluate_perfect_model_and_json_shape(tmp_path):
         assert entry["psnr"][split] == PSNR_CAP
         assert entry["ssim"][split] == pytest.approx(1.0)
         assert entry["blended_mae"][split] == pytest.approx(0.0, abs=1e-6)
+    # every val frame's bar height is one a training frame has (texel rows are discrete): nothing new held out
+    assert entry["nearest_training_mae"] == {"train": None, "val": 0.0}
     json.dumps(res, allow_nan=False)
 
 
