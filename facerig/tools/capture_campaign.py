@@ -44,6 +44,8 @@ from typing import Any
 
 import numpy as np
 
+from facerig.tools.serving import child_pids
+
 log = logging.getLogger(__name__)
 
 WARMUP_S = 10.0  # after the server answers: grids, the capture process, FaceMesh and torch warming up
@@ -76,8 +78,8 @@ def _tree_cpu_s(pid: int, children: bool = True) -> float | None:
             stat = Path(f"/proc/{p}/stat").read_text()
             fields = stat[stat.rindex(")") + 2 :].split()
             total += (int(fields[11]) + int(fields[12])) / hz
-            for task in Path(f"/proc/{p}/task").iterdir() if children else ():
-                todo += [int(c) for c in (task / "children").read_text().split()]
+            if children:
+                todo += child_pids(p)
         except (OSError, ValueError):
             if p == pid:
                 return None

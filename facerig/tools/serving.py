@@ -1,5 +1,6 @@
 """What the campaign tools share when they drive a real ``facerig serve``: a latent sender, the server's
-status over OSC, and waiting until it is up (issue 15's consumer, take and flood campaigns)."""
+status over OSC, waiting until it is up (issue 15's consumer, take and flood campaigns), and a process's
+children from /proc (the soak and capture campaigns' CPU figures)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,28 @@ import math
 import subprocess
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from facerig.runtime.netutil import free_port
 
-__all__ = ["frame_socket", "free_port", "latent_sender", "status", "stop_server", "wait_until_up"]
+__all__ = ["child_pids", "frame_socket", "free_port", "latent_sender", "status", "stop_server", "wait_until_up"]
+
+
+def child_pids(pid: int) -> list[int]:
+    """The live child processes of ``pid``, from every one of its threads' /proc entries (a child started
+    from a thread other than the main one is listed only under that thread's); [] where unreadable."""
+    out: list[int] = []
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return out
+    for task in tasks:
+        try:
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except (OSError, ValueError):  # the thread ended while it was read
+            continue
+    return out
 
 
 def frame_socket(endpoint: str, rcvhwm: int = 4) -> Any:

@@ -30,6 +30,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from facerig.tools.serving import child_pids
+
 
 def _proc_sample(pid: int) -> dict[str, int] | None:
     try:
@@ -39,13 +41,6 @@ def _proc_sample(pid: int) -> dict[str, int] | None:
     except (OSError, StopIteration, ValueError):
         return None
     return {"rss_kb": rss, "fds": fds}
-
-
-def _children(pid: int) -> list[int]:
-    try:
-        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
 
 
 def _drain(sock: socket.socket, stop: threading.Event, counts: dict[str, int], key: str) -> None:
@@ -202,7 +197,7 @@ def campaign(minutes: float, head: Path | None, sample_s: float, workdir: Path) 
         end = t0 + minutes * 60
         while time.monotonic() < end and proc.poll() is None:
             s = _proc_sample(proc.pid)
-            kids = [_proc_sample(c) for c in _children(proc.pid)]
+            kids = [_proc_sample(c) for c in child_pids(proc.pid)]
             samples.append({"t_s": round(time.monotonic() - t0, 1), "server": s,
                             "children": [k for k in kids if k is not None], **{k: counts[k] for k in counts}})
             time.sleep(min(sample_s, max(0.0, end - time.monotonic())) or 0.01)

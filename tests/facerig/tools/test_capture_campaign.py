@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from facerig.tools import capture_campaign as cc
+from facerig.tools.serving import child_pids
 
 linux = pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="reads /proc (Linux)")
 
@@ -25,11 +26,13 @@ def test_the_process_tree_counts_its_children():
     child = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"],
                              stdin=subprocess.PIPE)
     try:
+        # read in this order: CPU time only grows, so each figure read earlier is at most the later total
+        own = cc._tree_cpu_s(os.getpid(), children=False)
         alone = cc._tree_cpu_s(child.pid)
         with_parent = cc._tree_cpu_s(os.getpid())
-        assert alone is not None and with_parent is not None
-        assert with_parent >= alone  # this process's own time plus its child's
-        assert cc._tree_cpu_s(os.getpid(), children=False) <= with_parent
+        assert own is not None and alone is not None and with_parent is not None
+        assert with_parent >= own + alone - 1e-9  # this process's own time plus its child's
+        assert child.pid in child_pids(os.getpid())
         ticks = cc._system_ticks()
         assert ticks is not None and ticks[0] > ticks[1] >= 0 and ticks[2] >= 0
     finally:
