@@ -428,20 +428,27 @@ def mean_patch_mae(patches: dict[str, np.ndarray], blended: bool = False) -> dic
     return out
 
 
-def nearest_training_mae(patches: dict[str, np.ndarray]) -> dict[str, float | None]:
+def nearest_training_mae(patches: dict[str, np.ndarray], chunk: int = 128) -> dict[str, float | None]:
     """Mean over the val frames of the texture MAE to their nearest training patch (``train``: None).
 
     The floor of a model that can only give back training frames: the held-out error that is left when
-    the val frames show something no training frame does.  Exact (every pair), in int16 differences of the
-    8-bit patches, one val frame at a time.
+    the val frames show something no training frame does.  Every pair is compared (``torch.cdist`` with
+    p=1 over ``chunk`` training frames at a time: 857 x 151 frames of 320 x 102 texels in about 20 s).
     """
+    import torch
+
     train, val = patches.get("train"), patches.get("val")
     out: dict[str, float | None] = {"train": None, "val": None}
     if train is None or val is None or not len(train) or not len(val) or val.shape[1:] != train.shape[1:]:
         return out
-    flat = np.asarray(train, np.uint8).reshape(len(train), -1).astype(np.int16)
-    best = [int(np.abs(flat - np.asarray(v, np.int16).reshape(1, -1)).sum(1, dtype=np.int64).min()) for v in val]
-    out["val"] = float(np.mean(best)) / (255.0 * flat.shape[1])
+    flat = np.asarray(train).reshape(len(train), -1)
+    scale = 255.0 if flat.dtype == np.uint8 else 1.0
+    v = torch.from_numpy(np.asarray(val).reshape(len(val), -1).astype(np.float32))
+    best = torch.full((len(v),), float("inf"))
+    for i in range(0, len(flat), chunk):
+        t = torch.from_numpy(flat[i : i + chunk].astype(np.float32))
+        best = torch.minimum(best, torch.cdist(v, t, p=1).min(1).values)
+    out["val"] = float(best.double().mean()) / (scale * flat.shape[1])
     return out
 
 
