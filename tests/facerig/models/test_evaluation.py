@@ -212,7 +212,7 @@ def test_the_nearest_training_patch_error_is_each_val_frames_closest_one():
     res = nearest_training_mae({"train": train, "val": val})
     assert res["train"] is None
     assert res["val"] == pytest.approx((0.0 + 5.0 / 255.0) / 2, rel=1e-6)
-    assert nearest_training_mae({"train": train, "val": val}, chunk=4) == res  # the nearest in a later chunk too
+    assert nearest_training_mae({"train": train, "val": val}, chunk=1) == res  # one frame a chunk: the same
     assert nearest_training_mae({"train": train, "val": val[:0]}) == {"train": None, "val": None}
 
 
