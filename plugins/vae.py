@@ -94,8 +94,6 @@ class VAEConfig:
     geometry_norm: bool = True  # batch norm in the geometry path's layers (the paper's; off in the cpu preset)
     work_texels: int = 0  # 0: full resolution; else the texture path runs on the patch scaled to at most
     #                       this many texels (area down on the way in, bilinear up on the way out): CPU presets
-    full_res_channels: int = 0  # >0 (with work_texels): a two-conv stage of this width at the full patch size
-    #                             adds detail above the working size to the upsampled decode (module docstring)
     leak: float = 0.2  # LeakyReLU slope, everywhere (paper: 0.2)
     disc_channels: int = 64  # channels of the discriminator's first block, doubled per block
     disc_max_channels: int = 512  # cap on the discriminator's channels
@@ -127,7 +125,7 @@ class VAEConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the first field out of range."""
-        ints = {"work_texels": 0, "full_res_channels": 0, "latent_dim": 1, "blocks": 1, "base_channels": 1, "max_channels": 1, "bottleneck": 1,
+        ints = {"work_texels": 0, "latent_dim": 1, "blocks": 1, "base_channels": 1, "max_channels": 1, "bottleneck": 1,
                 "disc_channels": 1, "disc_max_channels": 1, "batch_size": 2, "epochs": 1}
         for name, low in ints.items():
             v = getattr(self, name)
@@ -233,11 +231,6 @@ def padded_shape(patch_shape: tuple[int, int], blocks: int) -> tuple[int, int]:
     return (-(-patch_shape[0] // m) * m, -(-patch_shape[1] // m) * m)
 
 
-def full_res_stage(cfg: VAEConfig, patch_shape: tuple[int, int]) -> bool:
-    """Whether the network has the full-resolution stage: asked for, and the patch is worked on smaller."""
-    return cfg.full_res_channels > 0 and work_shape(patch_shape, cfg.work_texels) != tuple(patch_shape)
-
-
 def texture_channels(cfg: VAEConfig) -> list[int]:
     """Output channels of the texture encoder blocks: base, doubled per block, capped."""
     return [min(cfg.base_channels * 2**i, cfg.max_channels) for i in range(cfg.blocks)]
@@ -259,9 +252,6 @@ def parameter_count(cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: 
         n += conv(cin, cout, 4) + bn(cout) + conv(cout, cout, 3) + bn(cout)
         cin = cout
     n += conv(chans[0], 3, 3)  # to RGB
-    if full_res_stage(cfg, patch_shape):
-        k = cfg.full_res_channels
-        n += conv(chans[0] + (3 if cfg.residual_mean else 0), k, 3) + conv(k, 3, 3)
     gbn = bn if cfg.geometry_norm else (lambda c: 0)  # noqa: E731
     g = 3 * vertex_count
     for h in cfg.geometry_hidden:
@@ -351,13 +341,6 @@ def nets():
             self.to_rgb = nn.Conv2d(chans[0], 3, 3, padding=1)
             if cfg.residual_mean:  # the training frames' mean patch as logits, set by VAERegionModel.create
                 self.register_buffer("mean_logit", torch.zeros(1, 3, *self.patch_shape))
-            self.full_res = None
-            if full_res_stage(cfg, self.patch_shape):  # starts as a no-op: its last conv is zero
-                k = cfg.full_res_channels
-                self.full_res = nn.Sequential(nn.Conv2d(chans[0] + (3 if cfg.residual_mean else 0), k, 3, padding=1),
-                                              nn.LeakyReLU(leak), nn.Conv2d(k, 3, 3, padding=1))
-                nn.init.zeros_(self.full_res[-1].weight)
-                nn.init.zeros_(self.full_res[-1].bias)
             back = widths[::-1]  # geometry_hidden reversed, then 3V
             self.geo_dec = nn.Sequential(*[dense(a, b, leak, gn) for a, b in zip(back[:-2], back[1:-1], strict=True)],
                                          nn.Linear(back[-2], back[-1]))
@@ -382,17 +365,10 @@ def nets():
         def decode(self, z):
             """(N, D) latents (unwhitened) -> patches (N, 3, H, W) in [0, 1], normalised vertices (N, 3V)."""
             t, g = self.fc_dec(z).split(self.split, 1)
-            f = self.tex_dec(t.reshape(-1, *self.feat_shape))  # (N, C0, Hp, Wp)
-            x = self.to_rgb(f)[..., : self.work_shape[0], : self.work_shape[1]]
+            x = self.tex_dec(t.reshape(-1, *self.feat_shape))  # (N, C0, Hp, Wp)
+            x = self.to_rgb(x)[..., : self.work_shape[0], : self.work_shape[1]]
             if self.work_shape != self.patch_shape:
                 x = F.interpolate(x, size=self.patch_shape, mode="bilinear", align_corners=False)
-            if self.full_res is not None:  # detail above the working size, guided by the mean patch's
-                f = F.interpolate(f[..., : self.work_shape[0], : self.work_shape[1]], size=self.patch_shape,
-                                  mode="bilinear", align_corners=False)
-                if hasattr(self, "mean_logit"):
-                    guide = torch.sigmoid(self.mean_logit).expand(len(f), -1, -1, -1) * 2.0 - 1.0
-                    f = torch.cat([f, guide], 1)
-                x = x + self.full_res(f)
             if hasattr(self, "mean_logit"):
                 x = x + self.mean_logit
             return torch.sigmoid(x), self.geo_dec(g)

@@ -14,14 +14,7 @@ from safetensors.numpy import load_file, save_file
 
 from facerig.errors import PluginError
 from facerig.region_model import CONFIG_FILE, WEIGHTS_FILE
-from facerig_plugins.vae import (
-    PRESETS,
-    VAEConfig,
-    VAERegionModel,
-    full_res_stage,
-    padded_shape,
-    parameter_count,
-)
+from facerig_plugins.vae import PRESETS, VAEConfig, VAERegionModel, padded_shape, parameter_count
 
 H, W, V, N = 13, 21, 7, 24  # odd sizes on purpose: the network pads and crops
 
@@ -112,38 +105,6 @@ def test_work_texels_scales_inside_and_keeps_the_output_size():
     out, _ = m.decode_batch(np.zeros((2, 2), np.float32))
     assert out.shape == (2, H, W, 3)
     assert parameter_count(cfg, (H, W), V) == m.parameter_count()
-
-
-def test_the_full_resolution_stage_starts_as_a_no_op_and_learns_detail_above_the_working_size():
-    import torch
-
-    base = dataclasses.replace(VAEConfig.preset("tiny"), work_texels=100, residual_mean=True)
-    patches, verts = synthetic(4)
-    torch.manual_seed(0)
-    plain = VAERegionModel.create(base, patches, verts)
-    torch.manual_seed(0)
-    cfg = dataclasses.replace(base, full_res_channels=4)
-    m = VAERegionModel.create(cfg, patches, verts)
-    assert parameter_count(cfg, (H, W), V) == m.parameter_count() > plain.parameter_count()
-    missing, _ = m.net.load_state_dict(plain.net.state_dict(), strict=False)
-    assert missing and all(k.startswith("full_res.") for k in missing)
-    z = np.float32([[0.0, 0.0], [1.0, -1.0]])
-    np.testing.assert_array_equal(m.decode_batch(z)[0], plain.decode_batch(z)[0])  # zero last conv: as before
-    # a texel-wide stripe is above the working size's resolution: only the full-resolution stage can draw it
-    target = torch.from_numpy(m.decode_batch(z[:1])[0]).permute(0, 3, 1, 2).clone()
-    target[..., ::2, :] = 0.9
-    opt = torch.optim.Adam(m.net.full_res.parameters(), lr=2e-2)
-    start = None
-    m.net.train()
-    for _ in range(60):
-        tex, _ = m.net.decode(torch.zeros(1, 2))
-        loss = (tex - target).abs().mean()
-        start = float(loss.detach()) if start is None else start
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert float(loss.detach()) < 0.5 * start
-    assert not full_res_stage(cfg, (4, 4)) and not full_res_stage(base, (H, W))  # nothing scaled, or not asked
 
 
 def test_discriminator_is_a_patchgan():
