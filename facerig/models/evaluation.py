@@ -353,9 +353,8 @@ def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow
              ) -> dict[str, dict[str, Any]]:
     """SPEC §1 ``facerig eval --json``: ``{REGION: {"model", "geometry_mad": {"train", "val"}, ...}}``, with
     ``frames``, ``mean_patch_mae``, ``blended_mae``, ``mean_patch_blended_mae``, ``nearest_training_mae``,
-    ``sharpness`` and
-    ``sharpness_score`` per split, ``interpolation_score``
-    and ``interpolation`` (see the module's docstring) beside."""
+    ``sharpness`` and ``sharpness_score`` per split, ``interpolation_score`` and ``interpolation`` (see the
+    module's docstring) beside."""
     from facerig.capture.dataset import load_region_frames
 
     head, models = _load(head_dir, registry)
