@@ -92,7 +92,7 @@ _BATCH = 64  # frames reconstructed at once
 LUMA = (0.299, 0.587, 0.114)  # Rec. 601 weights of the grey image the sharpness is measured on
 INTERP_PAIRS = 4  # closed-to-open paths per region for the interpolation score
 INTERP_POINTS = 9  # points on each path, ends included (the score uses the 7 between)
-_NEAREST_CHUNK = 32  # training patches compared at once in the nearest-patch search
+_NEAREST_CHUNK = 128  # training patches compared at once in the nearest-patch searches
 
 # SPEC §6 / the paper's Table 1 (the VAE after 100 epochs): (train, val).
 PAPER_REFERENCE: dict[str, dict[str, tuple[float, float]]] = {
@@ -192,28 +192,26 @@ def nearest_patches(queries: np.ndarray, references_u8: np.ndarray) -> tuple[np.
     """For each (M, H, W, 3) query in [0, 1] the index of the nearest (N, H, W, 3) 8-bit reference patch
     by texture MAE, and that MAE -> ((M,) int, (M,) float).
 
-    Exact (every reference is compared), in chunks so that the references are never all in float.
+    Exact (every reference is compared, ``torch.cdist`` with p=1: float32 sums, ~1e-6 relative), in chunks
+    of ``_NEAREST_CHUNK`` references so that they are never all in float.
     """
-    q = np.asarray(queries, np.float32).reshape(len(queries), -1)
+    import torch
+
+    q = torch.from_numpy(np.ascontiguousarray(np.asarray(queries, np.float32).reshape(len(queries), -1)))
     refs = np.asarray(references_u8)
     if len(refs) == 0:
         raise ValueError("nearest_patches: no reference patches")
     if refs.shape[1:] != np.shape(queries)[1:]:
         raise ValueError(f"nearest_patches: queries {np.shape(queries)[1:]} and references {refs.shape[1:]} differ")
-    best = np.full(len(q), np.inf)
-    index = np.zeros(len(q), np.int64)
-    buf = np.empty((min(_NEAREST_CHUNK, len(refs)), q.shape[1]), np.float32)
+    best = torch.full((len(q),), float("inf"))
+    index = torch.zeros(len(q), dtype=torch.int64)
     for s in range(0, len(refs), _NEAREST_CHUNK):
-        r = refs[s : s + _NEAREST_CHUNK].reshape(-1, q.shape[1]).astype(np.float32) / np.float32(255.0)
-        b = buf[: len(r)]
-        for m in range(len(q)):
-            np.subtract(r, q[m], out=b)
-            np.abs(b, out=b)
-            d = b.sum(1)  # float32, pairwise summation: ~1e-7 relative
-            j = int(np.argmin(d))
-            if d[j] < best[m]:
-                best[m], index[m] = float(d[j]), s + j
-    return index, best / q.shape[1]
+        r = torch.from_numpy(refs[s : s + _NEAREST_CHUNK].reshape(-1, q.shape[1]).astype(np.float32) / np.float32(255.0))
+        d, j = torch.cdist(q, r, p=1).min(1)
+        closer = d < best
+        best = torch.where(closer, d, best)
+        index = torch.where(closer, j + s, index)
+    return index.numpy(), best.double().numpy() / q.shape[1]
 
 
 def _pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -427,27 +425,19 @@ def mean_patch_mae(patches: dict[str, np.ndarray], blended: bool = False) -> dic
     return out
 
 
-def nearest_training_mae(patches: dict[str, np.ndarray], chunk: int = 128) -> dict[str, float | None]:
+def nearest_training_mae(patches: dict[str, np.ndarray]) -> dict[str, float | None]:
     """Mean over the val frames of the texture MAE to their nearest training patch (``train``: None).
 
     The floor of a model that can only give back training frames: the held-out error that is left when
-    the val frames show something no training frame does.  Every pair is compared (``torch.cdist`` with
-    p=1 over ``chunk`` training frames at a time: 857 x 151 frames of 320 x 102 texels in about 20 s).
+    the val frames show something no training frame does.  Exact (:func:`nearest_patches`: d6's 857 x 151
+    eye patches of 320 x 102 texels in about 20 s here).
     """
-    import torch
-
     train, val = patches.get("train"), patches.get("val")
     out: dict[str, float | None] = {"train": None, "val": None}
     if train is None or val is None or not len(train) or not len(val) or val.shape[1:] != train.shape[1:]:
         return out
-    flat = np.asarray(train).reshape(len(train), -1)
-    scale = 255.0 if flat.dtype == np.uint8 else 1.0
-    v = torch.from_numpy(np.asarray(val).reshape(len(val), -1).astype(np.float32))
-    best = torch.full((len(v),), float("inf"))
-    for i in range(0, len(flat), chunk):
-        t = torch.from_numpy(flat[i : i + chunk].astype(np.float32))
-        best = torch.minimum(best, torch.cdist(v, t, p=1).min(1).values)
-    out["val"] = float(best.double().mean()) / (scale * flat.shape[1])
+    queries = np.asarray(val, np.float32) / (255.0 if np.asarray(val).dtype == np.uint8 else 1.0)
+    out["val"] = float(nearest_patches(queries, np.asarray(train))[1].mean())
     return out
 
 

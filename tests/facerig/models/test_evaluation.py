@@ -212,7 +212,6 @@ def test_the_nearest_training_patch_error_is_each_val_frames_closest_one():
     res = nearest_training_mae({"train": train, "val": val})
     assert res["train"] is None
     assert res["val"] == pytest.approx((0.0 + 5.0 / 255.0) / 2, rel=1e-6)
-    assert nearest_training_mae({"train": train, "val": val}, chunk=1) == res  # one frame a chunk: the same
     assert nearest_training_mae({"train": train, "val": val[:0]}) == {"train": None, "val": None}
 
 
@@ -282,7 +281,10 @@ def test_evaluate_reports_sharpness_per_split(tmp_path):
     json.dumps(entry, allow_nan=False)
 
 
-def test_nearest_patches_is_exact():
+def test_nearest_patches_is_exact(monkeypatch):
+    from facerig.models import evaluation
+
+    monkeypatch.setattr(evaluation, "_NEAREST_CHUNK", 32)
     rng = np.random.default_rng(3)
     refs = rng.integers(0, 256, (70, 5, 6, 3), dtype=np.uint8)  # more than one chunk
     queries = refs[[3, 41, 69]].astype(np.float32) / 255 + 0.01
