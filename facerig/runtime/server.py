@@ -317,8 +317,11 @@ class Server:
         log.info("sink %s on %s", sink.name, getattr(sink, "bound_endpoint", sink.endpoint))
 
     def _start_controller(self, controller: Controller) -> None:
+        """Start it, and put it in the status at once: a client that reaches it while the controllers after
+        it are still starting finds its own source there (it used to wait for the last one)."""
         controller.start()
         self.controllers.append(controller)
+        self._update_status()
         log.info("controller %s on %s", controller.name, getattr(controller, "address", controller.endpoint))
 
     def close(self) -> None:

@@ -70,6 +70,39 @@ def test_the_status_has_every_key_before_the_first_frame(server):
     assert set(st["latents"]) == {"eyes", "mouth"}
 
 
+def test_a_started_controller_is_in_the_status_before_the_next_one_starts(server):
+    # The OSC controller answers status queries as soon as it is up, while later controllers (the web
+    # page, VMC) are still starting: its own source must be in the status by then.
+    from facerig.control.source import Controller, ControllerContext
+
+    class Idle(Controller):
+        def __init__(self, name: str) -> None:
+            self.name = name
+            super().__init__("x", ControllerContext(target=None))  # type: ignore[arg-type]
+
+        def _open(self) -> None:
+            pass
+
+        def _run(self) -> None:
+            self.stopping.wait()
+
+    first, second = Idle("first"), Idle("second")
+    seen: list[set[str]] = []
+    start_second = second.start
+    second.start = lambda: (seen.append(set(server.status()["sources"])), start_second())  # type: ignore[method-assign]
+    try:
+        server._start_controller(first)
+        assert "first" in server.status()["sources"]
+        server._start_controller(second)
+        (before,) = seen  # the status as the second one started: the first in it, the second not yet
+        assert "first" in before and "second" not in before
+        assert {"first", "second"} <= set(server.status()["sources"])
+    finally:
+        for c in (first, second):
+            c.stop()
+            server.controllers.remove(c)
+
+
 def test_status_reports_counts(server):
     server.run(frames=3)
     st = server.status()
