@@ -264,6 +264,11 @@ def clip_rows(clip: Clip, dataset: Path, trained: dict[tuple[str, str], dict[str
             "regions": regions}
 
 
+def _ratio(a: float | None, b: float | None) -> float | None:
+    """a / b, or None where either is missing or b is not positive."""
+    return None if a is None or b is None or b <= 0 else a / b
+
+
 def verdicts(models: dict[str, Any], mean_val: float | None) -> dict[str, dict[str, Any]]:
     """Issue 10's checks of the VAE against PCA-20D, GPLVM and the mean patch: value, limit, pass (None
     when a number is missing)."""
@@ -274,11 +279,8 @@ def verdicts(models: dict[str, Any], mean_val: float | None) -> dict[str, dict[s
         v = m.get(key)
         return v.get(split) if isinstance(v, dict) else v
 
-    def ratio(a: float | None, b: float | None) -> float | None:
-        return None if a is None or b is None or b <= 0 else a / b
-
     vae = get("vae", "texture_mae")
-    vs_pca, vs_mean = ratio(vae, get("pca", "texture_mae")), ratio(vae, mean_val)
+    vs_pca, vs_mean = _ratio(vae, get("pca", "texture_mae")), _ratio(vae, mean_val)
     s_vae, s_pca, s_gp = get("vae", "sharpness_score"), get("pca", "sharpness_score"), get("gplvm", "sharpness_score")
     i_vae, i_pca = get("vae", "interpolation_score", None), get("pca", "interpolation_score", None)
     sharper = None if None in (s_vae, s_pca, s_gp) else bool(s_vae < s_pca and s_vae < s_gp)
@@ -300,14 +302,11 @@ def reported(models: dict[str, Any]) -> dict[str, float | None]:
     def val(model: str, key: str) -> float | None:
         return models.get(model, {}).get(key, {}).get("val")
 
-    def ratio(a: float | None, b: float | None) -> float | None:
-        return None if a is None or b is None or b <= 0 else a / b
-
     pca = val("pca", "texture_mae")
     nearest = next((m["nearest_training_mae"].get("val") for m in models.values()
                     if m.get("nearest_training_mae", {}).get("val") is not None), None)
-    return {"vae_vs_pca_blended": ratio(val("vae", "blended_mae"), val("pca", "blended_mae")),
-            "nearest_training_vs_pca": ratio(nearest, pca)}
+    return {"vae_vs_pca_blended": _ratio(val("vae", "blended_mae"), val("pca", "blended_mae")),
+            "nearest_training_vs_pca": _ratio(nearest, pca)}
 
 
 def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
