@@ -66,9 +66,19 @@ def send(address: str, args: list[str], to: str = "127.0.0.1:9000", tcp: bool = 
     return (messages[0].address, list(messages[0].args)) if messages else None
 
 
+def _refuse_self_connect(sock: socket.socket) -> None:
+    """ConnectionRefusedError when the kernel gave the socket the very port it connects to: with nothing
+    listening on a port of the ephemeral range, a UDP socket (or a TCP one, by simultaneous open) may be
+    handed that port and talk to itself.  The message would come back as its own "reply" (a
+    ``/facerig/status`` with no arguments, to a client polling a server that is still starting)."""
+    if sock.getsockname()[:2] == sock.getpeername()[:2]:
+        raise ConnectionRefusedError("connected to itself: nothing listens on that port")
+
+
 def _send_udp(packet: bytes, family: int, sockaddr: tuple, timeout: float) -> bytes | None:
     with socket.socket(family, socket.SOCK_DGRAM) as sock:
         sock.connect(sockaddr)  # connected: only the server's datagrams arrive, and ICMP refusals surface
+        _refuse_self_connect(sock)
         sock.send(packet)
         sock.settimeout(timeout)
         try:
@@ -82,6 +92,7 @@ def _send_tcp(packet: bytes, family: int, sockaddr: tuple, timeout: float) -> by
     with socket.socket(family, socket.SOCK_STREAM) as sock:
         sock.settimeout(timeout)
         sock.connect(sockaddr)
+        _refuse_self_connect(sock)
         sock.sendall(wire.frame_slip(packet))
         decoder = wire.StreamDecoder(wire.SLIP)
         while (left := deadline - time.monotonic()) > 0:

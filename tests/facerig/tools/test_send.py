@@ -97,3 +97,22 @@ def test_nothing_listening_over_udp():
         assert send("/facerig/ping", [], to=f"127.0.0.1:{_closed_port(socket.SOCK_DGRAM)}", timeout=0.2) is None
     except FacerigError as e:
         assert "nothing listening" in str(e) and "UDP" in str(e)
+
+
+@pytest.mark.parametrize("tcp", [False, True])
+def test_a_socket_handed_the_port_it_connects_to_is_nothing_listening(monkeypatch, tcp):
+    """With nothing on a port of the ephemeral range, the kernel may give the client that very port: it
+    then talks to itself, and its own message came back as the "reply" (a /facerig/status without
+    arguments, to a test polling a server that was still starting).  Forced here by binding the client to
+    the port it connects to."""
+    real = socket.socket
+
+    class SelfBound(real):
+        def connect(self, address):
+            self.bind(address)
+            super().connect(address)
+
+    port = _closed_port(socket.SOCK_STREAM if tcp else socket.SOCK_DGRAM)
+    monkeypatch.setattr(socket, "socket", SelfBound)
+    with pytest.raises(FacerigError, match="nothing listening"):
+        send("/facerig/status", [], to=f"127.0.0.1:{port}", tcp=tcp, timeout=0.5)
