@@ -202,6 +202,7 @@ def evaluate_heads(clip: Clip, dataset: Path, models: list[str], st: Settings) -
     root = st.out / clip.name
     results: dict[str, dict[str, Any]] = {}
     redone = False
+    data_figures: dict[str, dict[str, Any]] = {}  # computed once per clip, not once per head
     for model in models:
         head = root / _HEADS_DIR / model
         path = root / _EVAL_DIR / f"{model}.json"
@@ -213,7 +214,7 @@ def evaluate_heads(clip: Clip, dataset: Path, models: list[str], st: Settings) -
             continue
         log.info("%s: eval %s", clip.name, model)
         t0 = time.perf_counter()
-        results[model] = evaluate(head, dataset)
+        results[model] = evaluate(head, dataset, data_figures=data_figures)
         _write_json(path, results[model])
         redone = True
         log.info("%s: eval %s: %.0f s", clip.name, model, time.perf_counter() - t0)

@@ -347,12 +347,17 @@ def check_dataset(head, dataset_dir: str | Path, allow_other_head: bool = False)
     return manifest
 
 
-def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow_other_head: bool = False
-             ) -> dict[str, dict[str, Any]]:
+def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow_other_head: bool = False,
+             data_figures: dict[tuple[str, str], dict[str, Any]] | None = None) -> dict[str, dict[str, Any]]:
     """SPEC §1 ``facerig eval --json``: ``{REGION: {"model", "geometry_mad": {"train", "val"}, ...}}``, with
     ``frames``, ``mean_patch_mae``, ``blended_mae``, ``mean_patch_blended_mae``, ``nearest_training_mae``,
     ``sharpness`` and ``sharpness_score`` per split, ``interpolation_score`` and ``interpolation`` (see the
-    module's docstring) beside."""
+    module's docstring) beside.
+
+    ``data_figures``: the figures that depend on the dataset alone (the mean patch's MAE, raw and blended,
+    and the nearest training patch's), per dataset folder and region, filled on first use.  Pass one dict
+    to the calls on a dataset (the model campaign evaluates three heads on each clip) and they are computed
+    once."""
     from facerig.capture.dataset import load_region_frames
 
     head, models = _load(head_dir, registry)
@@ -381,10 +386,9 @@ def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow
         for m in METRICS:
             entry[m] = {s: per_split[s][m] for s in SPLITS}
         entry["frames"] = {s: per_split[s]["frames"] for s in SPLITS}
-        entry["mean_patch_mae"] = mean_patch_mae(split_patches)
         entry["blended_mae"] = {s: per_split[s]["blended_mae"] for s in SPLITS}
-        entry["mean_patch_blended_mae"] = mean_patch_mae(split_patches, blended=True)
-        entry["nearest_training_mae"] = nearest_training_mae(split_patches)
+        key = (str(Path(dataset_dir).resolve()), spec.name)
+        entry.update(_data_figures(key, split_patches, {} if data_figures is None else data_figures))
         entry["sharpness"] = {s: per_split[s]["sharpness"] for s in SPLITS}
         entry["sharpness_score"] = {s: None if entry["sharpness"][s] is None else abs(entry["sharpness"][s] - 1.0)
                                     for s in SPLITS}
@@ -395,6 +399,21 @@ def evaluate(head_dir: str | Path, dataset_dir: str | Path, registry=None, allow
         entry["interpolation"] = interp
         results[spec.name] = entry
     return results
+
+
+def _data_figures(key: tuple[str, str], patches: dict[str, np.ndarray],
+                  known: dict[tuple[str, str], dict[str, Any]]) -> dict[str, Any]:
+    """A region's figures that need no model, from ``known`` when they are there for these frames (same
+    dataset folder and region, same counts and patch shape per split), else computed and stored in it."""
+    frames = {s: [len(p), *p.shape[1:]] for s, p in patches.items()}
+    got = known.get(key)
+    if got is None or got["frames"] != frames:
+        got = {"frames": frames, "figures": {
+            "mean_patch_mae": mean_patch_mae(patches),
+            "mean_patch_blended_mae": mean_patch_mae(patches, blended=True),
+            "nearest_training_mae": nearest_training_mae(patches)}}
+        known[key] = got
+    return {k: dict(v) for k, v in got["figures"].items()}
 
 
 def mean_patch_mae(patches: dict[str, np.ndarray], blended: bool = False) -> dict[str, float | None]:

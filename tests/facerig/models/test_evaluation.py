@@ -385,6 +385,36 @@ def test_evaluate_known_offset(tmp_path):
         assert 0 < entry["mean_patch_blended_mae"][split] < 1  # random frames: the blend does not explain them
 
 
+def test_the_data_only_figures_are_computed_once_for_heads_sharing_a_dict(tmp_path, monkeypatch):
+    """``data_figures``: a second head on the same dataset reuses the mean patch's and the nearest training
+    patch's figures (the model campaign evaluates three heads per clip); another dataset, or the same one
+    with other frames, computes them anew."""
+    from facerig.models import evaluation
+
+    calls = []
+    real_mean, real_nearest = evaluation.mean_patch_mae, evaluation.nearest_training_mae
+    monkeypatch.setattr(evaluation, "mean_patch_mae", lambda *a, **k: calls.append("mean") or real_mean(*a, **k))
+    monkeypatch.setattr(evaluation, "nearest_training_mae", lambda p: calls.append("nearest") or real_nearest(p))
+    head, data = make_dataset_and_head(tmp_path / "a")
+    alone = evaluate(head, data, registry=REGISTRY)["eyes"]
+    assert calls == ["mean", "mean", "nearest"]
+    shared: dict = {}
+    first = evaluate(head, data, registry=REGISTRY, data_figures=shared)["eyes"]
+    second = evaluate(head, data, registry=REGISTRY, data_figures=shared)["eyes"]
+    assert calls == ["mean", "mean", "nearest"] * 2
+    for key in ("mean_patch_mae", "mean_patch_blended_mae", "nearest_training_mae"):
+        assert first[key] == second[key] == alone[key]
+    first["mean_patch_mae"]["val"] = -1.0  # one head's results are its own
+    assert evaluate(head, data, registry=REGISTRY, data_figures=shared)["eyes"]["mean_patch_mae"] == alone["mean_patch_mae"]
+    other_head, other = make_dataset_and_head(tmp_path / "b", offset_patch=0.05)
+    evaluate(other_head, other, registry=REGISTRY, data_figures=shared)
+    assert calls == ["mean", "mean", "nearest"] * 3
+    entry = shared[(str(data.resolve()), "eyes")]
+    entry["frames"]["val"][0] += 1  # as if the val split now had another count
+    evaluate(head, data, registry=REGISTRY, data_figures=shared)
+    assert calls == ["mean", "mean", "nearest"] * 4
+
+
 def test_evaluate_refuses_a_dataset_from_another_head(tmp_path):
     head, data = make_dataset_and_head(tmp_path)
     from safetensors.numpy import load_file, save_file
