@@ -78,6 +78,8 @@ LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..
 _EIG_FLOOR = 1e-10  # whitening: covariance eigenvalues below this (relative) are lifted to it
 _FLOAT16_MIN_VALUES = 1 << 14  # store_float16: weight tensors of fewer values stay float32 (see there)
 _FLOAT16_MAX = 65504.0  # store_float16: a weight tensor with larger values stays float32
+LOGVAR_RANGE = (-16.0, 8.0)  # training: the posterior's log variance is clamped to this (sigma 3e-4 .. 55),
+#                              so that one bad step cannot sample z of 1e30 (a run diverged to kl inf)
 
 
 @dataclass(frozen=True)
@@ -391,6 +393,7 @@ def nets():
         def forward(self, patches, verts, sample: bool = True):
             """-> (patches, vertices, mu, logvar); ``sample`` draws z by reparameterisation, else z = mu."""
             mu, logvar = self.encode(patches, verts)
+            logvar = logvar.clamp(*LOGVAR_RANGE)
             z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
             tex, geo = self.decode(z)
             return tex, geo, mu, logvar

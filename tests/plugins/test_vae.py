@@ -213,3 +213,21 @@ def test_latent_octaves_feed_the_decoder_fourier_features_of_z():
         m.net.decode(z)
     assert torch.allclose(seen[0], features)
     assert torch.allclose(seen[0][0, 2 + 2 * 3 + 2], torch.cos(torch.tensor(0.25 * math.pi * 4)))
+
+
+def test_training_clamps_the_posterior_log_variance():
+    """One bad step cannot sample a z of 1e30 (a run with Fourier features diverged to kl inf): the
+    forward pass clamps log variance to LOGVAR_RANGE before sampling, and the KL term sees the clamped one."""
+    import torch
+
+    from facerig_plugins.vae import LOGVAR_RANGE
+
+    patches, verts = synthetic(4)
+    m = VAERegionModel.create(VAEConfig.preset("tiny"), patches, verts)
+    with torch.no_grad():
+        m.net.fc_logvar.bias.fill_(500.0)  # exp(250) overflows float32
+        x = torch.from_numpy(patches).permute(0, 3, 1, 2).float()
+        v = torch.from_numpy(m.normalise_vertices(verts))
+        tex, geo, mu, logvar = m.net(x, v)
+    assert float(logvar.max()) == LOGVAR_RANGE[1]
+    assert torch.isfinite(tex).all() and torch.isfinite(geo).all()
