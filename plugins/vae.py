@@ -78,8 +78,10 @@ LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..
 _EIG_FLOOR = 1e-10  # whitening: covariance eigenvalues below this (relative) are lifted to it
 _FLOAT16_MIN_VALUES = 1 << 14  # store_float16: weight tensors of fewer values stay float32 (see there)
 _FLOAT16_MAX = 65504.0  # store_float16: a weight tensor with larger values stays float32
-LOGVAR_RANGE = (-16.0, 8.0)  # training: the posterior's log variance is clamped to this (sigma 3e-4 .. 55),
-#                              so that one bad step cannot sample z of 1e30 (a run diverged to kl inf)
+LOGVAR_RANGE = (-30.0, 20.0)  # training: the posterior's log variance is clamped to this (sigma 3e-7 .. 2e4)
+#                               so that one bad step cannot sample a z of 1e30 (a run with Fourier features of z
+#                               at the decoder's input, tried and dropped, diverged to kl inf); trained runs
+#                               stay well inside (d10 mouth, KL weight 2e-8: -20.9 .. -4.4)
 
 
 @dataclass(frozen=True)
@@ -122,9 +124,6 @@ class VAEConfig:
     #                        (a clip of 200 frames and one of 1,000 cost the same); --epochs overrides it
     amp: bool = False  # CUDA only: bfloat16 autocast for the forward passes (the paper preset)
     min_frames: int = 2  # fewer training frames are refused: a 2-D manifold cannot be learned from them
-    latent_octaves: int = 0  # >0: the decoder sees z beside sin and cos of z * pi * 2**k for k < this (Fourier
-    #                           features: a 2-D code then maps to detail that changes quickly along it)
-    decoder_hidden: int = 0  # width of the decoder's first fully connected layer (0: ``bottleneck``)
     min_gain: float = 0.0  # a run that does not reconstruct its training frames at least this share better
     #                       than their mean patch learned nothing: train fails rather than write it (0: off)
 
@@ -160,7 +159,7 @@ class VAEConfig:
         for name in ("residual_mean", "amp"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
-        for name in ("warmup_steps", "target_steps", "min_frames", "latent_octaves", "decoder_hidden"):
+        for name in ("warmup_steps", "target_steps", "min_frames"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
@@ -221,11 +220,6 @@ PRESETS: dict[str, VAEConfig] = {
 }
 
 
-def decoder_inputs(cfg: VAEConfig) -> int:
-    """Width of the decoder's input: the latent, and its sine and cosine per octave."""
-    return cfg.latent_dim * (1 + 2 * cfg.latent_octaves)
-
-
 def work_shape(patch_shape: tuple[int, int], work_texels: int) -> tuple[int, int]:
     """The (height, width) the texture path sees: the patch, scaled down to ``work_texels`` if that is set."""
     h, w = int(patch_shape[0]), int(patch_shape[1])
@@ -272,8 +266,7 @@ def parameter_count(cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: 
     merged = feat + cfg.geometry_hidden[-1]
     fbn = bn if cfg.bottleneck_norm else (lambda c: 0)  # noqa: E731
     n += lin(merged, cfg.bottleneck) + fbn(cfg.bottleneck) + 2 * lin(cfg.bottleneck, cfg.latent_dim)
-    dh = cfg.decoder_hidden or cfg.bottleneck
-    n += lin(decoder_inputs(cfg), dh) + fbn(dh) + lin(dh, merged) + fbn(merged)
+    n += lin(cfg.latent_dim, cfg.bottleneck) + fbn(cfg.bottleneck) + lin(cfg.bottleneck, merged) + fbn(merged)
     g = cfg.geometry_hidden[-1]
     for h in list(cfg.geometry_hidden[::-1][1:]):
         n += lin(g, h) + gbn(h)
@@ -345,11 +338,8 @@ def nets():
             self.fc_mu = nn.Linear(cfg.bottleneck, cfg.latent_dim)
             self.fc_logvar = nn.Linear(cfg.bottleneck, cfg.latent_dim)
 
-            dh = cfg.decoder_hidden or cfg.bottleneck
-            self.fc_dec = nn.Sequential(dense(decoder_inputs(cfg), dh, leak, bn), dense(dh, feat + geo, leak, bn))
-            if cfg.latent_octaves:
-                self.register_buffer("octaves", math.pi * 2.0 ** torch.arange(cfg.latent_octaves, dtype=torch.float32),
-                                     persistent=False)
+            self.fc_dec = nn.Sequential(dense(cfg.latent_dim, cfg.bottleneck, leak, bn),
+                                        dense(cfg.bottleneck, feat + geo, leak, bn))
             outs = [*chans[::-1][1:], chans[0]]
             self.tex_dec = nn.Sequential(*[DecoderBlock(a, b, leak) for a, b in zip(chans[::-1], outs, strict=True)])
             self.to_rgb = nn.Conv2d(chans[0], 3, 3, padding=1)
@@ -378,9 +368,6 @@ def nets():
 
         def decode(self, z):
             """(N, D) latents (unwhitened) -> patches (N, 3, H, W) in [0, 1], normalised vertices (N, 3V)."""
-            if hasattr(self, "octaves"):
-                a = (z.unsqueeze(-1) * self.octaves).flatten(1)  # (N, D * octaves)
-                z = torch.cat([z, torch.sin(a), torch.cos(a)], 1)
             t, g = self.fc_dec(z).split(self.split, 1)
             x = self.tex_dec(t.reshape(-1, *self.feat_shape))  # (N, C0, Hp, Wp)
             x = self.to_rgb(x)[..., : self.work_shape[0], : self.work_shape[1]]

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 
 import numpy as np
 import pytest
@@ -191,28 +190,6 @@ def test_wrong_shapes_and_corrupt_files_are_clear_errors(model, tmp_path):
     (path / CONFIG_FILE).write_text(json.dumps(cfg))
     with pytest.raises(PluginError, match="unknown vae setting 'depth'"):
         VAERegionModel.load(path)
-
-
-def test_latent_octaves_feed_the_decoder_fourier_features_of_z():
-    """``latent_octaves``: the decoder's input is z beside sin and cos of z * pi * 2**k (z's axes first,
-    then each axis's sines by octave, then its cosines), and the parameter count follows."""
-    import torch
-
-    cfg = dataclasses.replace(VAEConfig.preset("tiny"), latent_octaves=3, decoder_hidden=24)
-    patches, verts = synthetic(4)
-    m = VAERegionModel.create(cfg, patches, verts)
-    assert m.net.fc_dec[0][0].in_features == 2 * (1 + 2 * 3)
-    assert m.net.fc_dec[0][0].out_features == 24
-    assert parameter_count(cfg, (H, W), V) == m.parameter_count()
-    z = torch.tensor([[0.25, -0.5]])
-    with torch.no_grad():
-        a = (z.unsqueeze(-1) * m.net.octaves).flatten(1)
-        features = torch.cat([z, torch.sin(a), torch.cos(a)], 1)
-        seen = []
-        m.net.fc_dec.register_forward_hook(lambda mod, inp, out: seen.append(inp[0]))
-        m.net.decode(z)
-    assert torch.allclose(seen[0], features)
-    assert torch.allclose(seen[0][0, 2 + 2 * 3 + 2], torch.cos(torch.tensor(0.25 * math.pi * 4)))
 
 
 def test_training_clamps_the_posterior_log_variance():
