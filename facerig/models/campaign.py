@@ -202,7 +202,7 @@ def evaluate_heads(clip: Clip, dataset: Path, models: list[str], st: Settings) -
     root = st.out / clip.name
     results: dict[str, dict[str, Any]] = {}
     redone = False
-    data_figures: dict[str, dict[str, Any]] = {}  # computed once per clip, not once per head
+    data_figures: dict[tuple[str, str], dict[str, Any]] = {}  # computed once per clip, not once per head
     for model in models:
         head = root / _HEADS_DIR / model
         path = root / _EVAL_DIR / f"{model}.json"
