@@ -55,6 +55,7 @@ JUDGE_MIN_MEAN_PATCH = 0.015  # a region whose mean-patch val MAE is below this 
 JUDGE_MIN_FRAMES = 150  # a clip shorter than this is too short to learn from
 VAE_VS_PCA = 1.25  # the VAE's val texture MAE at most this times PCA-20D's
 VAE_VS_MEAN = 0.8  # ... and at most this times the mean patch's
+STEP_SPIKE = 10.0  # ... and no training step's loss above this times its epoch's median
 _TRAIN_DIR, _EVAL_DIR, _FIG_DIR, _HEADS_DIR = "train", "eval", "figures", "heads"
 
 
@@ -252,6 +253,7 @@ def clip_rows(clip: Clip, dataset: Path, trained: dict[tuple[str, str], dict[str
                 "interpolation_score": r.get("interpolation_score"), "latent_dim": summary.get("latent_dim"),
                 "training_seconds": summary.get("seconds"), "resumed_from_epoch": summary.get("resumed_from_epoch"),
                 "epochs": summary.get("epochs"), "preset": summary.get("preset"),
+                "max_step_over_median": summary.get("max_step_over_median"),
             }
         mean_val = next((m["mean_patch_mae"].get("val") for m in per_model.values()), None)
         judged, why = True, ""
@@ -285,6 +287,7 @@ def verdicts(models: dict[str, Any], mean_val: float | None) -> dict[str, dict[s
     s_vae, s_pca, s_gp = get("vae", "sharpness_score"), get("pca", "sharpness_score"), get("gplvm", "sharpness_score")
     i_vae, i_pca = get("vae", "interpolation_score", None), get("pca", "interpolation_score", None)
     sharper = None if None in (s_vae, s_pca, s_gp) else bool(s_vae < s_pca and s_vae < s_gp)
+    spike = get("vae", "max_step_over_median", None)
     return {
         "vae_vs_pca": {"value": vs_pca, "limit": VAE_VS_PCA, "pass": None if vs_pca is None else vs_pca <= VAE_VS_PCA},
         "vae_vs_mean_patch": {"value": vs_mean, "limit": VAE_VS_MEAN,
@@ -292,6 +295,7 @@ def verdicts(models: dict[str, Any], mean_val: float | None) -> dict[str, dict[s
         "sharper_than_pca_and_gplvm": {"value": [s_vae, s_pca, s_gp], "pass": sharper},
         "interpolates_better_than_pca": {"value": [i_vae, i_pca],
                                          "pass": None if None in (i_vae, i_pca) else bool(i_vae < i_pca)},
+        "no_step_spike": {"value": spike, "limit": STEP_SPIKE, "pass": None if spike is None else spike <= STEP_SPIKE},
     }
 
 
@@ -345,13 +349,14 @@ def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
     out += ["", "## Verdicts", "",
             f"Judged: mean-patch val MAE >= {JUDGE_MIN_MEAN_PATCH} and >= {JUDGE_MIN_FRAMES} frames. Checks (val "
             f"split): VAE texture MAE <= {VAE_VS_PCA}x PCA-20D's and <= {VAE_VS_MEAN}x the mean patch's; VAE "
-            f"sharpness score lower than PCA's and GPLVM's; VAE interpolation score lower than PCA's. Reported "
+            f"sharpness score lower than PCA's and GPLVM's; VAE interpolation score lower than PCA's; no VAE training "
+            f"step's loss above {STEP_SPIKE:g}x its epoch's median (worst step / median). Reported "
             f"beside, not judged: VAE / PCA val MAE after the compositor's Poisson blend into each frame's own "
             f"surroundings (blended MAE), and the nearest training patch's val MAE over PCA-20D's (above "
             f"{VAE_VS_PCA}, a model that gave back every training frame exactly would still fail the first check).", "",
             "| clip | region | judged | VAE / PCA MAE | VAE / mean-patch MAE | sharpness score VAE, PCA, GPLVM "
-            "| interpolation score VAE, PCA | VAE / PCA blended MAE | nearest training / PCA MAE |",
-            "|---|---|---|---|---|---|---|---|---|"]
+            "| interpolation score VAE, PCA | worst step / median | VAE / PCA blended MAE | nearest training / PCA MAE |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         if "error" in row:
             continue
@@ -361,6 +366,7 @@ def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
             out.append(f"| {row['clip']} | {region} | {judged} | {_check(c['vae_vs_pca'], '.2f')} | "
                        f"{_check(c['vae_vs_mean_patch'], '.2f')} | {_check(c['sharper_than_pca_and_gplvm'], '.3f')} | "
                        f"{_check(c['interpolates_better_than_pca'], '.4f')} | "
+                       f"{_check(c['no_step_spike'], '.1f')} | "
                        f"{_num(reg.get('reported', {}).get('vae_vs_pca_blended'), '.2f')} | "
                        f"{_num(reg.get('reported', {}).get('nearest_training_vs_pca'), '.2f')} |")
     figs = {row["clip"]: sorted((st.out / row["clip"] / _FIG_DIR).glob("*.png"), key=_figure_order)

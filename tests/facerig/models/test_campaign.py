@@ -52,7 +52,9 @@ def test_a_campaign_trains_every_model_evaluates_and_writes_the_tables(ran):
     assert mouth["models"]["vae"]["epochs"] == 1 and mouth["models"]["vae"]["preset"] == "tiny"
     assert mouth["judged"] is False and "frames" in mouth["not_judged_because"]  # 20 frames < 150
     assert set(mouth["checks"]) == {"vae_vs_pca", "vae_vs_mean_patch", "sharper_than_pca_and_gplvm",
-                                    "interpolates_better_than_pca"}
+                                    "interpolates_better_than_pca", "no_step_spike"}
+    spike = mouth["models"]["vae"]["max_step_over_median"]
+    assert spike >= 1 and mouth["checks"]["no_step_spike"]["value"] == spike  # from the training summary
     assert all(c["pass"] in (True, False) for c in mouth["checks"].values())
     blended = {m: mouth["models"][m]["blended_mae"]["val"] for m in ("vae", "pca")}
     assert mouth["reported"]["vae_vs_pca_blended"] == pytest.approx(blended["vae"] / blended["pca"])
@@ -176,18 +178,19 @@ def test_clips_are_picked_by_name_and_datasets_reused(tmp_path, monkeypatch):
 
 
 def test_verdicts_and_what_is_judged():
-    def model(mae, sharp, interp):
+    def model(mae, sharp, interp, spike=None):
         return {"texture_mae": {"train": mae, "val": mae}, "sharpness_score": {"train": sharp, "val": sharp},
-                "interpolation_score": interp}
+                "interpolation_score": interp, "max_step_over_median": spike}
 
-    good = campaign.verdicts({"vae": model(0.020, 0.05, 0.010), "pca": model(0.018, 0.10, 0.020),
+    good = campaign.verdicts({"vae": model(0.020, 0.05, 0.010, 4.3), "pca": model(0.018, 0.10, 0.020),
                               "gplvm": model(0.030, 0.20, 0.015)}, mean_val=0.030)
     assert good["vae_vs_pca"]["value"] == pytest.approx(0.020 / 0.018) and good["vae_vs_pca"]["pass"]
     assert good["vae_vs_mean_patch"]["value"] == pytest.approx(2 / 3) and good["vae_vs_mean_patch"]["pass"]
     assert good["sharper_than_pca_and_gplvm"]["pass"] and good["interpolates_better_than_pca"]["pass"]
-    bad = campaign.verdicts({"vae": model(0.040, 0.15, 0.030), "pca": model(0.018, 0.10, 0.020),
+    assert good["no_step_spike"] == {"value": 4.3, "limit": 10.0, "pass": True}
+    bad = campaign.verdicts({"vae": model(0.040, 0.15, 0.030, 10.5), "pca": model(0.018, 0.10, 0.020),
                              "gplvm": model(0.030, 0.20, 0.015)}, mean_val=0.045)
-    assert [c["pass"] for c in bad.values()] == [False, False, False, False]
+    assert [c["pass"] for c in bad.values()] == [False, False, False, False, False]
     missing = campaign.verdicts({"vae": model(0.02, 0.1, 0.01)}, mean_val=None)
     assert all(c["pass"] is None for c in missing.values())
 
