@@ -289,14 +289,18 @@ def verdicts(models: dict[str, Any], mean_val: float | None) -> dict[str, dict[s
     sharper = None if None in (s_vae, s_pca, s_gp) else bool(s_vae < s_pca and s_vae < s_gp)
     spike = get("vae", "max_step_over_median", None)
     return {
-        "vae_vs_pca": {"value": vs_pca, "limit": VAE_VS_PCA, "pass": None if vs_pca is None else vs_pca <= VAE_VS_PCA},
-        "vae_vs_mean_patch": {"value": vs_mean, "limit": VAE_VS_MEAN,
-                              "pass": None if vs_mean is None else vs_mean <= VAE_VS_MEAN},
+        "vae_vs_pca": _at_most(vs_pca, VAE_VS_PCA),
+        "vae_vs_mean_patch": _at_most(vs_mean, VAE_VS_MEAN),
         "sharper_than_pca_and_gplvm": {"value": [s_vae, s_pca, s_gp], "pass": sharper},
         "interpolates_better_than_pca": {"value": [i_vae, i_pca],
                                          "pass": None if None in (i_vae, i_pca) else bool(i_vae < i_pca)},
-        "no_step_spike": {"value": spike, "limit": STEP_SPIKE, "pass": None if spike is None else spike <= STEP_SPIKE},
+        "no_step_spike": _at_most(spike, STEP_SPIKE),
     }
+
+
+def _at_most(value: float | None, limit: float) -> dict[str, Any]:
+    """A check that passes when ``value`` is at most ``limit`` (pass None when the value is missing)."""
+    return {"value": value, "limit": limit, "pass": None if value is None else value <= limit}
 
 
 def reported(models: dict[str, Any]) -> dict[str, float | None]:
