@@ -77,7 +77,9 @@ from facerig.region_model import RegionModel, TrainingContext, TrainingData, che
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
 _EIG_FLOOR = 1e-10  # whitening: covariance eigenvalues below this (relative) are lifted to it
 _FLOAT16_MIN_VALUES = 1 << 14  # store_float16: weight tensors of fewer values stay float32 (see there)
-_FLOAT16_MAX = 65504.0  # store_float16: a weight tensor with larger values stays float32
+_FLOAT16_MAX = 65504.0
+_GRAM_COLUMNS = 1 << 15  # basis network: columns of the frames handled at once in float64
+_BASIS_FLOOR = 1e-8  # basis network: principal components of less variance than this share of the first are dropped  # store_float16: a weight tensor with larger values stays float32
 LOGVAR_RANGE = (-30.0, 20.0)  # training: the posterior's log variance is clamped to this (sigma 3e-7 .. 2e4)
 #                               so that one bad step cannot sample a z of 1e30 (a run with Fourier features of z
 #                               at the decoder's input, tried and dropped, diverged to kl inf); trained runs
@@ -126,6 +128,16 @@ class VAEConfig:
     min_frames: int = 2  # fewer training frames are refused: a 2-D manifold cannot be learned from them
     min_gain: float = 0.0  # a run that does not reconstruct its training frames at least this share better
     #                       than their mean patch learned nothing: train fails rather than write it (0: off)
+    # The network (issue 10): "conv" is the paper's (Fig. 8); "basis" is the cpu preset's, an MLP encoder and
+    # decoder over the coefficients of the training frames' principal components (see BasisVAENet).
+    architecture: str = "conv"
+    basis_size: int = 1024  # basis: the principal components kept at most (a model keeps min(this, N - 1) for N
+    #                         training frames, and its saved config says how many)
+    mlp_hidden: tuple[int, ...] = (512, 256)  # basis: the encoder's layer widths (the decoder mirrors them)
+    kl_weight_per_texel: float = 0.0  # >0: the KL weight is this over the patch's 3 H W values (replaces
+    #                                   kl_weight), so one setting weighs the KL alike at every patch size
+    checkpoint_seconds: float = 0.0  # write the checkpoint after an epoch only when this long has passed since
+    #                                  the last one (and after the last epoch); 0: after every epoch
 
     def validate(self) -> None:
         """Raise ValueError naming the first field out of range."""
@@ -169,6 +181,23 @@ class VAEConfig:
             raise ValueError(f"min_gain: expected a share in [0, 1), got {self.min_gain!r}")
         if not (isinstance(self.kl_warmup, (int, float)) and 0 <= self.kl_warmup <= 1):
             raise ValueError(f"kl_warmup: expected a share of the steps in [0, 1], got {self.kl_warmup!r}")
+        if self.architecture not in ("conv", "basis"):
+            raise ValueError(f"architecture: expected 'conv' or 'basis', got {self.architecture!r}")
+        if isinstance(self.basis_size, bool) or not isinstance(self.basis_size, int) or self.basis_size < 1:
+            raise ValueError(f"basis_size: expected an integer >= 1, got {self.basis_size!r}")
+        if not self.mlp_hidden or any(isinstance(g, bool) or not isinstance(g, int) or g < 1 for g in self.mlp_hidden):
+            raise ValueError(f"mlp_hidden: expected positive integers, got {self.mlp_hidden!r}")
+        for name in ("kl_weight_per_texel", "checkpoint_seconds"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+        if self.architecture == "basis":
+            if self.adversarial_weight > 0:
+                raise ValueError("adversarial_weight: the basis network trains on coefficients, not patches, so it "
+                                 "has no adversarial term; set it to 0 or use architecture 'conv'")
+            if self.texture_loss != "l2":
+                raise ValueError("texture_loss: the basis network's loss is the squared error of the coefficients "
+                                 "(an L2 on the texels); set it to 'l2'")
 
     @classmethod
     def preset(cls, name: str) -> VAEConfig:
@@ -180,6 +209,7 @@ class VAEConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["geometry_hidden"] = list(self.geometry_hidden)
+        d["mlp_hidden"] = list(self.mlp_hidden)
         return d
 
     @classmethod
@@ -194,6 +224,10 @@ class VAEConfig:
             if not isinstance(d["geometry_hidden"], (list, tuple)):
                 raise ValueError(f"geometry_hidden: expected a list of integers, got {d['geometry_hidden']!r}")
             d["geometry_hidden"] = tuple(d["geometry_hidden"])
+        if "mlp_hidden" in d:
+            if not isinstance(d["mlp_hidden"], (list, tuple)):
+                raise ValueError(f"mlp_hidden: expected a list of integers, got {d['mlp_hidden']!r}")
+            d["mlp_hidden"] = tuple(d["mlp_hidden"])
         cfg = cls(**d)
         cfg.validate()
         return cfg
@@ -204,16 +238,26 @@ PRESETS: dict[str, VAEConfig] = {
     # forward passes run in bfloat16 autocast (``amp``): float16's range needs a loss scaler with a GAN and
     # batch norm, bfloat16's does not.
     "paper": VAEConfig(amp=True, min_frames=48, min_gain=0.1),
-    # CPU: any clip in about 12 minutes per region on 2 cores (about 2,500 steps of 8 frames, whatever the
-    # clip's length); the texture path works at 128x128 texels' worth (16,384) and adds the full-resolution
+    # CPU (issue 10): the basis network (BasisVAENet), trained on the coefficients of the training frames'
+    # principal components, so a step costs milliseconds however large the patch: 6,000 steps of 16 frames
+    # in about a minute a region on 2 cores.  The reconstruction loss is the squared error of the joint
+    # texture + geometry vector, the two weighted as the pca and gplvm models weigh them; the KL weight is
+    # one over the patch's 3 H W values (the standard VAE's per-texel scale).  Warm-up, cosine decay,
+    # clipping and the KL ramp as in cpu-conv.  Why: docs/models.md, "The basis VAE".
+    "cpu": VAEConfig(architecture="basis", basis_size=1024, mlp_hidden=(512, 256), texture_loss="l2",
+                     texture_weight=1.0, geometry_weight=1.0, kl_weight_per_texel=1.0, adversarial_weight=0.0,
+                     lr=1e-3, batch_size=16, epochs=100, target_steps=6000, lr_schedule="cosine", warmup_steps=100,
+                     grad_clip=1.0, kl_warmup=0.1, min_frames=48, min_gain=0.1, checkpoint_seconds=30.0),
+    # The cpu preset before the basis network (the demo head's VAEs are this): any clip in about 12 minutes
+    # per region on 2 cores (about 2,500 steps of 8 frames, whatever the clip's length); the texture path works at 128x128 texels' worth (16,384) and adds the full-resolution
     # mean patch, so static detail keeps its sharpness.  Adam at 1e-3 (ten times the paper's rate: a CPU run
     # has a few thousand steps, not ~50,000), warmed up, cosine-decayed, gradients clipped; the KL term ramps
     # in over the first 10% of the steps.  Why each: the module docstring.
-    "cpu": VAEConfig(blocks=5, base_channels=16, max_channels=128, geometry_hidden=(256, 128), bottleneck=64,
-                     work_texels=16384, disc_channels=16, disc_max_channels=64, lr=1e-3, batch_size=8,
-                     epochs=100, target_steps=2500, adversarial_weight=0.0, geometry_norm=False,
-                     residual_mean=True, lr_schedule="cosine", warmup_steps=100, grad_clip=1.0, kl_warmup=0.1,
-                     min_frames=48, min_gain=0.1),
+    "cpu-conv": VAEConfig(blocks=5, base_channels=16, max_channels=128, geometry_hidden=(256, 128), bottleneck=64,
+                          work_texels=16384, disc_channels=16, disc_max_channels=64, lr=1e-3, batch_size=8,
+                          epochs=100, target_steps=2500, adversarial_weight=0.0, geometry_norm=False,
+                          residual_mean=True, lr_schedule="cosine", warmup_steps=100, grad_clip=1.0, kl_warmup=0.1,
+                          min_frames=48, min_gain=0.1),
     # Tests: seconds on a tiny synthetic region.
     "tiny": VAEConfig(blocks=3, base_channels=8, max_channels=16, geometry_hidden=(32,), bottleneck=16,
                       disc_channels=8, disc_max_channels=16, lr=1e-3, epochs=2),
@@ -242,10 +286,15 @@ def texture_channels(cfg: VAEConfig) -> list[int]:
 
 def parameter_count(cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: int) -> int:
     """Trainable parameters of the VAE (without the discriminator), computed without torch."""
+    lin = lambda cin, cout: cin * cout + cout  # noqa: E731
+    if cfg.architecture == "basis":  # the fixed basis is a buffer, not a parameter
+        widths = [cfg.basis_size, *cfg.mlp_hidden]
+        n = sum(lin(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True)) + 2 * lin(widths[-1], cfg.latent_dim)
+        back = [cfg.latent_dim, *cfg.mlp_hidden[::-1], cfg.basis_size]
+        return n + sum(lin(a, b) for a, b in zip(back[:-1], back[1:], strict=True))
     chans = texture_channels(cfg)
     conv = lambda cin, cout, k: cin * cout * k * k + cout  # noqa: E731
     bn = lambda c: 2 * c  # noqa: E731
-    lin = lambda cin, cout: cin * cout + cout  # noqa: E731
     n = 0
     cin = 3
     for c in chans:  # encoder blocks
@@ -410,6 +459,157 @@ def nets():
     return VAENet, PatchDiscriminator
 
 
+@functools.cache
+def basis_net():
+    """The basis network's torch module class (imported on first use): ``BasisVAENet``."""
+    import torch
+    from torch import nn
+
+    class BasisVAENet(nn.Module):
+        """The cpu preset's VAE: MLPs over the coefficients of the training frames' principal components.
+
+        A frame is the joint vector ``[patch (C, H, W) flattened, normalised vertices * geometry_scale]``
+        minus the training frames' mean, with the geometry scaled to the texture's total variance (as the
+        ``pca`` and ``gplvm`` models weigh them).  The encoder's first layer is the fixed projection on the
+        ``basis_size`` leading principal directions of the training frames (``basis``, orthonormal rows) and
+        the decoder's last the fixed expansion back: the learned layers in between are small MLPs, so a
+        training step costs the same for any patch size, and the decoded patch keeps the training frames'
+        full resolution.  Because the basis is orthonormal, the squared error of the coefficients is the
+        squared error of the joint vector within the basis' span: training runs on coefficients alone
+        (:meth:`coefficient_terms`) and never touches a full-size patch.
+
+        The same ``encode`` / ``decode`` / ``forward`` signatures as the conv network, so the model class,
+        whitening, checkpoints and ``facerig eval`` treat both alike.
+        """
+
+        coefficient_space = True
+
+        def __init__(self, cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: int) -> None:
+            super().__init__()
+            self.patch_shape = tuple(patch_shape)
+            self.texels = 3 * self.patch_shape[0] * self.patch_shape[1]
+            joint = self.texels + 3 * int(vertex_count)
+            r, leak = cfg.basis_size, cfg.leak
+            # Set from the training frames by fit_basis (VAERegionModel.create); saved with the weights.
+            self.register_buffer("mean", torch.zeros(joint))
+            self.register_buffer("basis", torch.zeros(r, joint))
+            self.register_buffer("live", torch.zeros(r))  # 1 for the basis rows in use, 0 beyond the rank
+            self.register_buffer("geometry_scale", torch.ones(()))
+            self.register_buffer("coefficient_scale", torch.ones(()))
+            widths = [r, *cfg.mlp_hidden]
+            layers: list[nn.Module] = []
+            for a, b in zip(widths[:-1], widths[1:], strict=True):
+                layers += [nn.Linear(a, b), nn.LeakyReLU(leak)]
+            self.enc = nn.Sequential(*layers)
+            self.fc_mu = nn.Linear(widths[-1], cfg.latent_dim)
+            self.fc_logvar = nn.Linear(widths[-1], cfg.latent_dim)
+            back = [cfg.latent_dim, *cfg.mlp_hidden[::-1]]
+            layers = []
+            for a, b in zip(back[:-1], back[1:], strict=True):
+                layers += [nn.Linear(a, b), nn.LeakyReLU(leak)]
+            self.dec = nn.Sequential(*layers, nn.Linear(back[-1], r))
+
+        @torch.no_grad()
+        def fit_basis(self, patches, verts) -> None:
+            """Principal directions, mean and scales from the training frames: ``patches`` (N, 3, H, W) in
+            [0, 1], ``verts`` (N, 3V) normalised.  Through the N x N Gram matrix (N frames, not texels)."""
+            x = patches.reshape(len(patches), -1).float()
+            v = verts.float()
+            mt, mv = x.mean(0), v.mean(0)
+            tex_var, geo_var = float(((x - mt) ** 2).sum()), float(((v - mv) ** 2).sum())
+            gs = math.sqrt(tex_var / geo_var) if geo_var > 1e-12 and tex_var > 0 else 1.0
+            self.geometry_scale.fill_(gs)
+            self.mean.copy_(torch.cat([mt, mv * gs]))
+            y = torch.cat([x, v * gs], 1) - self.mean
+            # The Gram matrix and the rows in float64, a block of columns at a time (y itself in float64 would
+            # be twice the memory): in float32 the small components' rows came out far from unit length, and
+            # the coefficients' squared error was then not the texels' (held-out MAE 0.0218 against 0.0160).
+            cols = range(0, y.shape[1], _GRAM_COLUMNS)
+            gram = sum(y[:, c : c + _GRAM_COLUMNS].double() @ y[:, c : c + _GRAM_COLUMNS].double().T for c in cols)
+            vals, vecs = torch.linalg.eigh(gram)
+            order = torch.argsort(vals, descending=True)
+            vals, vecs = vals[order], vecs[:, order]
+            keep = int(min(len(self.live), int((vals > vals[0].clamp_min(1e-300) * _BASIS_FLOOR).sum())))
+            self.basis.zero_()
+            self.live.zero_()
+            if keep:
+                proj = vecs[:, :keep].T / vals[:keep].sqrt()[:, None]  # (keep, N) float64
+                for c in cols:
+                    self.basis[:keep, c : c + _GRAM_COLUMNS] = (proj @ y[:, c : c + _GRAM_COLUMNS].double()).float()
+                self.live[:keep] = 1.0
+                coeffs = y @ self.basis[:keep].T
+                self.coefficient_scale.fill_(float(coeffs.pow(2).mean().sqrt().clamp_min(1e-8)))
+
+        def coefficients(self, patches, verts):
+            """(N, 3, H, W) patches in [0, 1] and (N, 3V) normalised vertices -> (N, basis_size)."""
+            j = torch.cat([patches.reshape(len(patches), -1).float(), verts.float() * self.geometry_scale], 1)
+            return (j - self.mean) @ self.basis.T
+
+        def residual(self, patches, verts):
+            """Per frame squared norms of what the basis misses, per texel value like
+            :meth:`coefficient_terms`: ``(coefficients, texture rest (N,), geometry rest (N,))``.  A held-out
+            frame's squared error is its coefficients' plus these: exactly in sum (the rest is orthogonal to
+            the basis), and texture and geometry each to within a cross term of the two that the sum cancels."""
+            j = torch.cat([patches.reshape(len(patches), -1).float(), verts.float() * self.geometry_scale], 1)
+            j = j - self.mean
+            c = j @ self.basis.T
+            rest = j - c @ self.basis
+            tex = rest[:, : self.texels].pow(2).sum(1) / self.texels
+            return c, tex, rest[:, self.texels :].pow(2).sum(1) / self.texels
+
+        def expand(self, c):
+            """(N, basis_size) coefficients -> patches (N, 3, H, W) clamped to [0, 1], normalised vertices."""
+            j = c @ self.basis + self.mean
+            tex = j[:, : self.texels].reshape(len(c), 3, *self.patch_shape).clamp(0.0, 1.0)
+            return tex, j[:, self.texels :] / self.geometry_scale
+
+        def encode_coefficients(self, c):
+            h = self.enc(c / self.coefficient_scale)
+            return self.fc_mu(h), self.fc_logvar(h)
+
+        def decode_coefficients(self, z):
+            return self.dec(z) * self.coefficient_scale * self.live
+
+        def encode(self, patches, verts):
+            """patches (N, 3, H, W) in [0, 1], normalised vertices (N, 3V) -> mu, logvar (N, D)."""
+            return self.encode_coefficients(self.coefficients(patches, verts))
+
+        def decode(self, z):
+            """(N, D) latents (unwhitened) -> patches (N, 3, H, W) in [0, 1], normalised vertices (N, 3V)."""
+            return self.expand(self.decode_coefficients(z))
+
+        def forward(self, x, verts, sample: bool = True):
+            """Patches and vertices -> (patches, vertices, mu, logvar), as the conv network; or, given (N,
+            basis_size) coefficients as ``x``, -> (coefficients, None, mu, logvar) (training's fast path)."""
+            c = x if x.ndim == 2 else self.coefficients(x, verts)
+            mu, logvar = self.encode_coefficients(c)
+            logvar = logvar.clamp(*LOGVAR_RANGE)
+            z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
+            out = self.decode_coefficients(z)
+            if x.ndim == 2:
+                return out, None, mu, logvar
+            tex, geo = self.expand(out)
+            return tex, geo, mu, logvar
+
+        def coefficient_terms(self, predicted, target) -> dict:
+            """Squared errors per texel value of (N, basis_size) coefficients: ``texture`` (the texels' MSE)
+            and ``geometry`` (the vertices' share of the joint error, on the same per-texel scale), within
+            the basis' span.  Only the geometry columns of the basis are expanded (3V of them)."""
+            d = (predicted - target) * self.live
+            geo = d @ self.basis[:, self.texels :]
+            total, geo_sq = d.pow(2).sum(1), geo.pow(2).sum(1)
+            return {"texture": (total - geo_sq).clamp_min(0.0).mean() / self.texels,
+                    "geometry": geo_sq.mean() / self.texels}
+
+    return BasisVAENet
+
+
+def build_net(cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: int):
+    """The network ``cfg.architecture`` names, untrained."""
+    cls = basis_net() if cfg.architecture == "basis" else nets()[0]
+    return cls(cfg, patch_shape, vertex_count)
+
+
 class VAERegionModel(RegionModel):
     """The paper's VAE: ``decode_batch`` and ``encode`` work in whitened latent units.
 
@@ -441,7 +641,6 @@ class VAERegionModel(RegionModel):
             raise ValueError(f"vertex_mean: expected finite shape ({vertex_count}, 3), got {vertex_mean.shape}")
         if not (math.isfinite(vertex_std) and vertex_std > 0):
             raise ValueError(f"vertex_std: expected a positive finite number, got {vertex_std!r}")
-        VAENet, _ = nets()
         self.config = config
         self.preset = preset
         self.latent_dim = config.latent_dim
@@ -450,7 +649,7 @@ class VAERegionModel(RegionModel):
         self.vertex_count = int(vertex_count)
         self.vertex_mean = vertex_mean
         self.vertex_std = float(vertex_std)
-        self.net = VAENet(config, self.patch_shape, self.vertex_count)
+        self.net = build_net(config, self.patch_shape, self.vertex_count)
         self.net.eval()
         # Whitening: z_white = whiten @ (mu - latent_mean); identity until fit_whitening.
         self.latent_mean = np.zeros(config.latent_dim, np.float32)
@@ -492,8 +691,14 @@ class VAERegionModel(RegionModel):
         std = float(np.sqrt(np.mean((vertices - mean) ** 2)))
         if not std > 1e-8:
             std = 1.0  # no motion at all: any scale will do
+        if config.architecture == "basis":  # N centred frames span at most N - 1 directions: no zero rows stored
+            config = dataclasses.replace(config, basis_size=max(1, min(config.basis_size, len(patches) - 1)))
         model = cls(config, patches.shape[1:3], vertices.shape[1], mean, std, preset=preset)
-        if config.residual_mean:
+        if config.architecture == "basis":
+            import torch
+
+            model.net.fit_basis(_patches_to_tensor(patches, "cpu"), torch.from_numpy(model.normalise_vertices(vertices)))
+        elif config.residual_mean:
             model.set_mean_patch(patches)
         return model
 

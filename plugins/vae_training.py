@@ -70,6 +70,7 @@ def train(cls: type[VAERegionModel], data: TrainingData, ctx: TrainingContext) -
                desc=f"train {ctx.region}", unit="step", disable=not (ctx.progress and dist.is_main),
                dynamic_ncols=True, leave=True)
     t_start = time.perf_counter()
+    last_checkpoint = t_start
     steps_run = 0
     try:
         for epoch in range(plan.start_epoch, cfg.epochs):
@@ -78,9 +79,13 @@ def train(cls: type[VAERegionModel], data: TrainingData, ctx: TrainingContext) -
             nets.steps_done += batches.n_batches
             if dist.is_main:
                 if batches.val_x is not None:
-                    record.update(_val_losses(cfg, nets.net, batches.val_x, batches.val_v, plan.device))
+                    record.update(_val_losses(cfg, nets.net, batches.val_x, batches.val_v, plan.device,
+                                              batches.val_rest))
                 nets.history.append(record)
-                _checkpoint(ctx, plan, nets, epoch)
+                now = time.perf_counter()
+                if epoch + 1 == cfg.epochs or now - last_checkpoint >= cfg.checkpoint_seconds:
+                    _checkpoint(ctx, plan, nets, epoch)
+                    last_checkpoint = now
                 ctx.log.debug("epoch %d: %s", epoch + 1, record)
             dist.barrier()
     finally:
@@ -119,6 +124,13 @@ def lr_factor(cfg: VAEConfig, step: int, total: int) -> float:
         t = min(max(step - cfg.warmup_steps, 0) / max(total - cfg.warmup_steps, 1), 1.0)
         f *= 0.03 + 0.97 * 0.5 * (1.0 + math.cos(math.pi * t))
     return f
+
+
+def kl_weight(cfg: VAEConfig, patch_shape: tuple[int, int]) -> float:
+    """The KL term's full weight: ``kl_weight_per_texel`` over the patch's 3 H W values where that is set."""
+    if cfg.kl_weight_per_texel:
+        return cfg.kl_weight_per_texel / (3 * patch_shape[0] * patch_shape[1])
+    return cfg.kl_weight
 
 
 def kl_factor(cfg: VAEConfig, step: int, total: int) -> float:
@@ -213,6 +225,7 @@ def _build(cls: type[VAERegionModel], data: TrainingData, ctx: TrainingContext, 
             raise TrainingError(f"{ck_path}: cannot rebuild the model ({exc})") from None
     else:
         model = cls.create(cfg, data.patches, data.vertices, preset=plan.preset)
+        plan.cfg = cfg = model.config  # the basis network sizes itself to the frames: the checkpoint says how
     net = model.net.to(dev)
     gan = cfg.adversarial_weight > 0
     disc = model.make_discriminator().to(dev) if gan else None
@@ -255,6 +268,7 @@ class _Batches:
     v_all: Any  # (N, 3V) float32, normalised
     val_x: Any
     val_v: Any
+    val_rest: Any = None  # basis network: (N, 2) what the basis misses of each val frame (texture, geometry)
 
 
 def _batches(data: TrainingData, ctx: TrainingContext, plan: _Plan, nets: _Nets) -> _Batches:
@@ -272,11 +286,35 @@ def _batches(data: TrainingData, ctx: TrainingContext, plan: _Plan, nets: _Nets)
     n_batches = per_rank // batch + (1 if per_rank % batch >= 2 else 0)  # a last batch of 1 breaks batch norm
     x_all = torch.from_numpy(np.ascontiguousarray(data.patches)).permute(0, 3, 1, 2)
     v_all = torch.from_numpy(nets.model.normalise_vertices(data.vertices))
+    if _coefficient_space(nets.net):  # the basis network trains on the frames' coefficients alone
+        x_all = _coefficients(nets.net, x_all, v_all, plan.device)
     val_x = val_v = None
     if data.val_patches is not None and dist.is_main:
         val_x = torch.from_numpy(np.ascontiguousarray(data.val_patches)).permute(0, 3, 1, 2)
         val_v = torch.from_numpy(nets.model.normalise_vertices(data.val_vertices))
-    return _Batches(sampler, batch, n_batches, x_all, v_all, val_x, val_v)
+    val_rest = None
+    if val_x is not None and _coefficient_space(nets.net):  # the val losses from coefficients too
+        val_x, val_rest = _coefficients(nets.net, val_x, val_v, plan.device, residual=True)
+    return _Batches(sampler, batch, n_batches, x_all, v_all, val_x, val_v, val_rest)
+
+
+def _coefficient_space(net) -> bool:
+    return bool(getattr(getattr(net, "module", net), "coefficient_space", False))
+
+
+def _coefficients(net, x_u8, v, dev, chunk: int = 64, residual: bool = False):
+    """(N, 3, H, W) uint8 patches and (N, 3V) normalised vertices -> (N, basis_size) float32 coefficients;
+    with ``residual``, also (N, 2): what the basis misses of each frame (texture, geometry; per texel value)."""
+    import torch
+
+    out, rest = [], []
+    with torch.no_grad():
+        for i in range(0, len(x_u8), chunk):
+            x = x_u8[i : i + chunk].to(dev).float() / 255.0
+            c, tex, geo = net.residual(x, v[i : i + chunk].to(dev))
+            out.append(c.float().cpu())
+            rest.append(torch.stack([tex, geo], 1).float().cpu())
+    return (torch.cat(out), torch.cat(rest)) if residual else torch.cat(out)
 
 
 # -- one epoch ----------------------------------------------------------------------------------------------
@@ -285,7 +323,7 @@ def _epoch(ctx: TrainingContext, plan: _Plan, nets: _Nets, b: _Batches, epoch: i
     import torch
 
     cfg, dev, dist = plan.cfg, plan.device, ctx.dist
-    _seed_all(plan.seed * 1_000_003 + epoch * 1_009 + dist.rank)
+    _seed_all(epoch_seed(plan.seed, epoch, dist.rank))
     b.sampler.set_epoch(epoch)
     order = list(b.sampler)
     nets.net.train()
@@ -298,7 +336,8 @@ def _epoch(ctx: TrainingContext, plan: _Plan, nets: _Nets, b: _Batches, epoch: i
     total = cfg.epochs * b.n_batches
     for step in range(b.n_batches):
         idx = torch.as_tensor(order[step * b.batch : (step + 1) * b.batch])
-        x = (b.x_all[idx].to(dev).float() / 255.0).contiguous()
+        x = b.x_all[idx].to(dev)
+        x = x.float() if x.dtype != torch.uint8 else (x.float() / 255.0).contiguous()  # coefficients, or patches
         v = b.v_all[idx].to(dev)
         global_step = epoch * b.n_batches + step
         for opt in (nets.opt_g, nets.opt_d):
@@ -307,7 +346,7 @@ def _epoch(ctx: TrainingContext, plan: _Plan, nets: _Nets, b: _Batches, epoch: i
         with _autocast(cfg, dev):
             tex, terms = vae_losses(cfg, nets.net_t, x, v)
         tex, terms = tex.float(), {k: t.float() for k, t in terms.items()}
-        kl_w = cfg.kl_weight * kl_factor(cfg, global_step, total)
+        kl_w = kl_weight(cfg, nets.model.patch_shape) * kl_factor(cfg, global_step, total)
         loss_d = _discriminator_step(ctx, cfg, nets, x, tex, terms, epoch, step) if adversarial else None
         loss_g = _generator_step(ctx, cfg, nets, tex, terms, loss_d, adversarial, epoch, step, kl_w)
         now = {"total": loss_g, "discriminator": loss_d, **terms}
@@ -328,16 +367,20 @@ def _epoch(ctx: TrainingContext, plan: _Plan, nets: _Nets, b: _Batches, epoch: i
 def vae_losses(cfg: VAEConfig, net, x, v) -> tuple[Any, dict[str, Any]]:
     """One forward pass: (generator outputs, reconstruction and KL terms); kept apart so tests can poison it.
 
-    ``x`` (B, 3, H, W) in [0, 1], ``v`` (B, 3V) normalised vertices.
+    ``x`` (B, 3, H, W) in [0, 1], ``v`` (B, 3V) normalised vertices; for the basis network ``x`` is the
+    frames' (B, basis_size) coefficients, and the terms are its :meth:`coefficient_terms`.
     """
     import torch
     import torch.nn.functional as F
 
     tex, geo, mu, logvar = net(x, v)
-    rec_t = F.l1_loss(tex, x) if cfg.texture_loss == "l1" else F.mse_loss(tex, x)
-    rec_g = F.mse_loss(geo, v)
+    if geo is None:  # the basis network's coefficients
+        terms = getattr(net, "module", net).coefficient_terms(tex, x)
+    else:
+        terms = {"texture": F.l1_loss(tex, x) if cfg.texture_loss == "l1" else F.mse_loss(tex, x),
+                 "geometry": F.mse_loss(geo, v)}
     kl = (-0.5 * torch.sum(1 + logvar - mu.pow(2) - logvar.exp(), dim=1)).mean()
-    return tex, {"texture": rec_t, "geometry": rec_g, "kl": kl}
+    return tex, {**terms, "kl": kl}
 
 
 def _discriminator_step(ctx: TrainingContext, cfg: VAEConfig, nets: _Nets, x, tex, terms: dict[str, Any],
@@ -388,6 +431,17 @@ def _autocast(cfg: VAEConfig, dev):
     return contextlib.nullcontext()
 
 
+def epoch_seed(seed: int, epoch: int, rank: int) -> int:
+    """The seed of one epoch on one process: (seed, epoch, rank) hashed (numpy's SeedSequence), so that no
+    epoch's random stream is the one that initialised the network.  The earlier ``seed * 1_000_003 +
+    epoch * 1_009 + rank`` gave epoch 0 of seed 0 the initialisation's own stream, and the reparameterisation
+    noise of the first epoch was the numbers the weights were drawn from: on d14's mouth the basis VAE's
+    held-out MAE came out at 0.0219 that way in each of three runs, and at 0.0160-0.0166 in nine runs without
+    the replay."""
+    state = np.random.SeedSequence([int(seed), int(epoch), int(rank)]).generate_state(1, np.uint64)[0]
+    return int(state >> np.uint64(1))
+
+
 def _seed_all(seed: int) -> None:
     import torch
 
@@ -427,8 +481,10 @@ def _check_finite(ctx: TrainingContext, epoch: int, step: int, terms: dict[str, 
 
 
 # -- the epoch's validation ---------------------------------------------------------------------------------
-def _val_losses(cfg: VAEConfig, net, val_x, val_v, dev) -> dict[str, float]:
-    """Validation reconstruction losses through the posterior means (eval mode)."""
+def _val_losses(cfg: VAEConfig, net, val_x, val_v, dev, val_rest=None) -> dict[str, float]:
+    """Validation reconstruction losses through the posterior means (eval mode).  For the basis network
+    ``val_x`` holds the frames' coefficients and ``val_rest`` what the basis misses of them: its losses
+    are on the scale it trains on, without expanding a patch."""
     import torch
     import torch.nn.functional as F
 
@@ -436,12 +492,19 @@ def _val_losses(cfg: VAEConfig, net, val_x, val_v, dev) -> dict[str, float]:
     tex_sum, geo_sum, n = 0.0, 0.0, 0
     with torch.no_grad():
         for i in range(0, len(val_x), 16):
-            x = val_x[i : i + 16].to(dev).float() / 255.0
-            v = val_v[i : i + 16].to(dev)
-            tex, geo, _, _ = net(x, v, sample=False)
-            rec = F.l1_loss(tex, x) if cfg.texture_loss == "l1" else F.mse_loss(tex, x)
-            tex_sum += float(rec) * len(x)
-            geo_sum += float(F.mse_loss(geo, v)) * len(x)
+            x, v = val_x[i : i + 16].to(dev), val_v[i : i + 16].to(dev)
+            if val_rest is not None:
+                out, _, _, _ = net(x, v, sample=False)
+                terms = net.coefficient_terms(out, x)
+                rest = val_rest[i : i + 16].to(dev).mean(0)
+                tex_sum += (float(terms["texture"]) + float(rest[0])) * len(x)
+                geo_sum += (float(terms["geometry"]) + float(rest[1])) * len(x)
+            else:
+                x = x.float() / 255.0
+                tex, geo, _, _ = net(x, v, sample=False)
+                rec = F.l1_loss(tex, x) if cfg.texture_loss == "l1" else F.mse_loss(tex, x)
+                tex_sum += float(rec) * len(x)
+                geo_sum += float(F.mse_loss(geo, v)) * len(x)
             n += len(x)
     net.train()
     return {"val_texture": tex_sum / n, "val_geometry": geo_sum / n}
@@ -458,8 +521,9 @@ def _learned(data: TrainingData, net, b: _Batches, dev, limit: int = 256) -> dic
     rec_sum = base_sum = 0.0
     with torch.no_grad():
         for i in range(0, len(pick), 16):
-            x = b.x_all[pick[i : i + 16]].to(dev).float() / 255.0
-            tex, _, _, _ = net(x, b.v_all[pick[i : i + 16]].to(dev), sample=False)
+            sel = pick[i : i + 16].numpy()
+            x = torch.from_numpy(np.ascontiguousarray(data.patches[sel])).permute(0, 3, 1, 2).to(dev).float() / 255.0
+            tex, _, _, _ = net(x, b.v_all[sel].to(dev), sample=False)
             rec_sum += float((tex.float() - x).abs().mean()) * len(x)
             base_sum += float((mean - x).abs().mean()) * len(x)
     return {"texture": rec_sum / len(pick), "mean_patch_texture": base_sum / len(pick)}

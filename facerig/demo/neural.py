@@ -29,7 +29,7 @@ import numpy as np
 REGIONS = ("eyes", "mouth")
 
 
-def train_demo_vae(dataset: Path, head: Path, preset: str = "cpu", epochs: int | None = None,
+def train_demo_vae(dataset: Path, head: Path, preset: str = "cpu-conv", epochs: int | None = None,
                    progress: bool = True) -> dict[str, dict]:
     """Train, orient and install the VAEs; returns each region's training summary."""
     from facerig.capture.dataset import load_region_frames
@@ -80,7 +80,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m facerig.demo.neural", description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", type=Path, required=True, help="the virtual-capture dataset (facerig.demo.build --dataset)")
     p.add_argument("--head", type=Path, required=True, help="the demo head folder to install the VAEs into")
-    p.add_argument("--preset", default="cpu", help="VAE preset (default cpu)")
+    p.add_argument("--preset", default="cpu-conv", help="VAE preset (default cpu-conv: the committed demo head's network)")
     p.add_argument("--epochs", type=int, help="override the preset's epochs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)

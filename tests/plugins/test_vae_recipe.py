@@ -61,13 +61,14 @@ def make_dataset(root, n_train: int = 64, n_val: int = 12, still: bool = False, 
     return root, patches[:n_train], patches[n_train:]
 
 
-def test_the_cpu_recipe_beats_the_mean_patch_by_30_percent_on_held_out_frames(tmp_path):
+@pytest.mark.parametrize(("preset", "epochs", "architecture"), [("cpu", 60, "basis"), ("cpu-conv", 12, "conv")])
+def test_the_cpu_recipe_beats_the_mean_patch_by_30_percent_on_held_out_frames(tmp_path, preset, epochs, architecture):
     from facerig_plugins.vae import VAERegionModel
 
     ds, train, val = make_dataset(tmp_path / "ds")
-    summary = train_region(ds, "mouth", "vae", tmp_path / "head", preset="cpu", epochs=12, progress=False, seed=0)
+    summary = train_region(ds, "mouth", "vae", tmp_path / "head", preset=preset, epochs=epochs, progress=False, seed=0)
     model = VAERegionModel.load(tmp_path / "head" / "regions" / "mouth")
-    assert model.config.residual_mean and model.config.lr_schedule == "cosine"
+    assert model.config.architecture == architecture and model.config.lr_schedule == "cosine"
     mean = train.astype(np.float64).mean(0) / 255
     vals = val.astype(np.float64) / 255
     mean_mae = np.abs(vals - mean).mean()

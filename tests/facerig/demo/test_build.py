@@ -133,9 +133,9 @@ def test_dataset_from_the_virtual_capture_trains_vaes_into_the_head(tmp_path, mo
     from facerig_plugins import vae
 
     pytest.importorskip("mediapipe", reason="building the demo head needs mediapipe (FaceMesh)")
-    # The cpu preset's network (its tensors are what is stored as float16), on 14 frames for one epoch:
+    # The cpu-conv preset's network (the committed demo head's; its tensors are stored as float16), on 14 frames:
     # its refusals of too few frames and of a run that learned nothing are beside this test's point.
-    monkeypatch.setitem(vae.PRESETS, "cpu", dataclasses.replace(vae.PRESETS["cpu"], min_frames=2, min_gain=0.0))
+    monkeypatch.setitem(vae.PRESETS, "cpu-conv", dataclasses.replace(vae.PRESETS["cpu-conv"], min_frames=2, min_gain=0.0))
     pytest.importorskip("skimage", reason="building the demo head needs scikit-image (the astronaut photo)")
     from facerig.capture.dataset import Manifest, load_region_frames
     from facerig.demo.neural import train_demo_vae
@@ -148,8 +148,8 @@ def test_dataset_from_the_virtual_capture_trains_vaes_into_the_head(tmp_path, mo
     assert [f.split for f in manifest.frames].count("val") == 16 // build.VAL_EVERY
     train = load_region_frames(ds, "mouth", "train")
     assert train["patches"].dtype == np.uint8 and len(train["patches"]) == 16 - 16 // build.VAL_EVERY
-    # The cpu preset: its tensors are large enough to be stored as float16 (tiny's are not).
-    train_demo_vae(ds, head_dir, preset="cpu", epochs=1, progress=False)
+    # The cpu-conv preset: its tensors are large enough to be stored as float16 (tiny's are not).
+    train_demo_vae(ds, head_dir, preset="cpu-conv", epochs=1, progress=False)
     head = load_head(head_dir)
     assert {r.plugin for r in head.regions} == {"vae"}
     assert (head_dir / "regions" / "mouth_pca" / "model.safetensors").is_file()  # the PCA models kept aside
