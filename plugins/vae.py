@@ -35,8 +35,16 @@ GAN 0.0104 / 0.0128; with it at 1e-2 from the start 0.0149 / 0.0148; at 1e-3 fro
 0.0159; eyes 0.0105 at epoch 20 before the GAN (1e-2) joined, 0.0179 at epoch 40 after.  The paper
 preset keeps it (weight 1e-2; ``adversarial_start`` delays it if wanted).
 
-The CPU recipe (issue 10: the one tuned on one clip at texture 256 did not carry over to other performers at
-the default 512).  ``residual_mean``: the decoder adds its output to the training frames' mean patch (in
+The ``cpu`` preset's network is :class:`BasisVAENet` (``architecture = "basis"``, issue 10): the encoder's
+first layer and the decoder's last are the training frames' principal directions (all of them, up to
+``basis_size``), fixed, and what is learned is two small MLPs between the coefficients and the 2-D latent.
+A step then costs milliseconds whatever the patch size, so a CPU affords 6,000 steps of 16 frames in a
+minute or two, and a decoded patch keeps the frames' full resolution (the conv network's texture path
+worked at 16,384 texels and capped its sharpness).  On the held-out frames of d14's mouth at texture 512 it
+reaches a texture MAE of 0.0166 where the conv network reached 0.0203 (docs/models.md, "The basis VAE").
+
+The ``cpu-conv`` recipe (issue 10: the one tuned on one clip at texture 256 did not carry over to other
+performers at the default 512).  ``residual_mean``: the decoder adds its output to the training frames' mean patch (in
 logits, at full resolution), so a run starts at the mean patch's error rather than at grey and the static
 detail (skin, lashes) stays as sharp as the frames even where the texture path works at a lower resolution.
 ``work_texels`` 16,384 (a mouth of 247x199 is worked on at 142x114): a step costs a third of the full size's,
