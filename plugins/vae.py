@@ -38,7 +38,7 @@ preset keeps it (weight 1e-2; ``adversarial_start`` delays it if wanted).
 The ``cpu`` preset's network is :class:`BasisVAENet` (``architecture = "basis"``, issue 10): the encoder's
 first layer and the decoder's last are the training frames' principal directions (all of them, up to
 ``basis_size``), fixed, and what is learned is two small MLPs between the coefficients and the 2-D latent.
-A step then costs milliseconds whatever the patch size, so a CPU affords 6,000 steps of 16 frames in a
+A step then costs milliseconds whatever the patch size, so a CPU affords 6,000 steps of 32 frames in a
 minute or two, and a decoded patch keeps the frames' full resolution (the conv network's texture path
 worked at 16,384 texels and capped its sharpness).  On the held-out frames of d14's mouth at texture 512 it
 reaches a texture MAE of 0.0166 where the conv network reached 0.0203 (docs/models.md, "The basis VAE").
@@ -247,14 +247,15 @@ PRESETS: dict[str, VAEConfig] = {
     # batch norm, bfloat16's does not.
     "paper": VAEConfig(amp=True, min_frames=48, min_gain=0.1),
     # CPU (issue 10): the basis network (BasisVAENet), trained on the coefficients of the training frames'
-    # principal components, so a step costs milliseconds however large the patch: 6,000 steps of 16 frames
-    # in about a minute a region on 2 cores.  The reconstruction loss is the squared error of the joint
+    # principal components, so a step costs milliseconds however large the patch: 6,000 steps of 32 frames
+    # in about a minute a region on 2 cores (batch 16 let one step of d9's mouth reach 15.5x its epoch's
+    # median as the KL ramp ended; 32: 2.3).  The reconstruction loss is the squared error of the joint
     # texture + geometry vector, the two weighted as the pca and gplvm models weigh them; the KL weight is
     # one over the patch's 3 H W values (the standard VAE's per-texel scale).  Warm-up, cosine decay,
     # clipping and the KL ramp as in cpu-conv.  Why: docs/models.md, "The basis VAE".
     "cpu": VAEConfig(architecture="basis", basis_size=1024, mlp_hidden=(512, 256), texture_loss="l2",
                      texture_weight=1.0, geometry_weight=1.0, kl_weight_per_texel=1.0, adversarial_weight=0.0,
-                     lr=1e-3, batch_size=16, epochs=100, target_steps=6000, lr_schedule="cosine", warmup_steps=100,
+                     lr=1e-3, batch_size=32, epochs=100, target_steps=6000, lr_schedule="cosine", warmup_steps=100,
                      grad_clip=1.0, kl_warmup=0.1, min_frames=48, min_gain=0.1, checkpoint_seconds=30.0),
     # The cpu preset before the basis network (the demo head's VAEs are this): any clip in about 12 minutes
     # per region on 2 cores (about 2,500 steps of 8 frames, whatever the clip's length); the texture path works at 128x128 texels' worth (16,384) and adds the full-resolution
