@@ -41,7 +41,8 @@ first layer and the decoder's last are the training frames' principal directions
 A step then costs milliseconds whatever the patch size, so a CPU affords 6,000 steps of 32 frames in a
 minute or two, and a decoded patch keeps the frames' full resolution (the conv network's texture path
 worked at 16,384 texels and capped its sharpness).  On the held-out frames of d14's mouth at texture 512 it
-reaches a texture MAE of 0.0166 where the conv network reached 0.0203 (docs/models.md, "The basis VAE").
+reaches a texture MAE of 0.0174 where the conv network reached 0.0203, in 65 s instead of 511 s
+(docs/models.md, "The basis VAE: the cpu preset since 2026-12-22").
 
 The ``cpu-conv`` recipe (issue 10: the one tuned on one clip at texture 256 did not carry over to other
 performers at the default 512).  ``residual_mean``: the decoder adds its output to the training frames' mean patch (in
@@ -252,7 +253,8 @@ PRESETS: dict[str, VAEConfig] = {
     # median as the KL ramp ended; 32: 2.3).  The reconstruction loss is the squared error of the joint
     # texture + geometry vector, the two weighted as the pca and gplvm models weigh them; the KL weight is
     # one over the patch's 3 H W values (the standard VAE's per-texel scale).  Warm-up, cosine decay,
-    # clipping and the KL ramp as in cpu-conv.  Why: docs/models.md, "The basis VAE".
+    # clipping and the KL ramp as in cpu-conv.  Why: docs/models.md, "The basis VAE: the cpu preset since
+    # 2026-12-22".
     "cpu": VAEConfig(architecture="basis", basis_size=1024, mlp_hidden=(512, 256), texture_loss="l2",
                      texture_weight=1.0, geometry_weight=1.0, kl_weight_per_texel=1.0, adversarial_weight=0.0,
                      lr=1e-3, batch_size=32, epochs=100, target_steps=6000, lr_schedule="cosine", warmup_steps=100,
