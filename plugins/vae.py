@@ -86,9 +86,9 @@ from facerig.region_model import RegionModel, TrainingContext, TrainingData, che
 LATENT_BOUND = 4.0  # the paper's preview range; SPEC §2 asks for at least -4..+4
 _EIG_FLOOR = 1e-10  # whitening: covariance eigenvalues below this (relative) are lifted to it
 _FLOAT16_MIN_VALUES = 1 << 14  # store_float16: weight tensors of fewer values stay float32 (see there)
-_FLOAT16_MAX = 65504.0
+_FLOAT16_MAX = 65504.0  # store_float16: a weight tensor with larger values stays float32
 _GRAM_COLUMNS = 1 << 15  # basis network: columns of the frames handled at once in float64
-_BASIS_FLOOR = 1e-8  # basis network: principal components of less variance than this share of the first are dropped  # store_float16: a weight tensor with larger values stays float32
+_BASIS_FLOOR = 1e-8  # basis network: principal components of less variance than this share of the first are dropped
 LOGVAR_RANGE = (-30.0, 20.0)  # training: the posterior's log variance is clamped to this (sigma 3e-7 .. 2e4)
 #                               so that one bad step cannot sample a z of 1e30 (a run with Fourier features of z
 #                               at the decoder's input, tried and dropped, diverged to kl inf); trained runs
@@ -507,18 +507,15 @@ def basis_net():
             self.register_buffer("live", torch.zeros(r))  # 1 for the basis rows in use, 0 beyond the rank
             self.register_buffer("geometry_scale", torch.ones(()))
             self.register_buffer("coefficient_scale", torch.ones(()))
-            widths = [r, *cfg.mlp_hidden]
-            layers: list[nn.Module] = []
-            for a, b in zip(widths[:-1], widths[1:], strict=True):
-                layers += [nn.Linear(a, b), nn.LeakyReLU(leak)]
-            self.enc = nn.Sequential(*layers)
-            self.fc_mu = nn.Linear(widths[-1], cfg.latent_dim)
-            self.fc_logvar = nn.Linear(widths[-1], cfg.latent_dim)
-            back = [cfg.latent_dim, *cfg.mlp_hidden[::-1]]
-            layers = []
-            for a, b in zip(back[:-1], back[1:], strict=True):
-                layers += [nn.Linear(a, b), nn.LeakyReLU(leak)]
-            self.dec = nn.Sequential(*layers, nn.Linear(back[-1], r))
+            def mlp(widths: list[int]) -> list[nn.Module]:
+                """[linear, LReLU] from each width to the next."""
+                return [m for a, b in zip(widths[:-1], widths[1:], strict=True) for m in (nn.Linear(a, b), nn.LeakyReLU(leak))]
+
+            hidden = list(cfg.mlp_hidden)
+            self.enc = nn.Sequential(*mlp([r, *hidden]))
+            self.fc_mu = nn.Linear(hidden[-1], cfg.latent_dim)
+            self.fc_logvar = nn.Linear(hidden[-1], cfg.latent_dim)
+            self.dec = nn.Sequential(*mlp([cfg.latent_dim, *hidden[::-1]]), nn.Linear(hidden[0], r))
 
         @torch.no_grad()
         def fit_basis(self, patches, verts) -> None:
@@ -551,18 +548,21 @@ def basis_net():
                 coeffs = y @ self.basis[:keep].T
                 self.coefficient_scale.fill_(float(coeffs.pow(2).mean().sqrt().clamp_min(1e-8)))
 
+        def centred(self, patches, verts):
+            """(N, 3, H, W) patches in [0, 1] and (N, 3V) normalised vertices -> (N, joint) minus the mean."""
+            j = torch.cat([patches.reshape(len(patches), -1).float(), verts.float() * self.geometry_scale], 1)
+            return j - self.mean
+
         def coefficients(self, patches, verts):
             """(N, 3, H, W) patches in [0, 1] and (N, 3V) normalised vertices -> (N, basis_size)."""
-            j = torch.cat([patches.reshape(len(patches), -1).float(), verts.float() * self.geometry_scale], 1)
-            return (j - self.mean) @ self.basis.T
+            return self.centred(patches, verts) @ self.basis.T
 
         def residual(self, patches, verts):
             """Per frame squared norms of what the basis misses, per texel value like
             :meth:`coefficient_terms`: ``(coefficients, texture rest (N,), geometry rest (N,))``.  A held-out
             frame's squared error is its coefficients' plus these: exactly in sum (the rest is orthogonal to
             the basis), and texture and geometry each to within a cross term of the two that the sum cancels."""
-            j = torch.cat([patches.reshape(len(patches), -1).float(), verts.float() * self.geometry_scale], 1)
-            j = j - self.mean
+            j = self.centred(patches, verts)
             c = j @ self.basis.T
             rest = j - c @ self.basis
             tex = rest[:, : self.texels].pow(2).sum(1) / self.texels

@@ -286,15 +286,15 @@ def _batches(data: TrainingData, ctx: TrainingContext, plan: _Plan, nets: _Nets)
     n_batches = per_rank // batch + (1 if per_rank % batch >= 2 else 0)  # a last batch of 1 breaks batch norm
     x_all = torch.from_numpy(np.ascontiguousarray(data.patches)).permute(0, 3, 1, 2)
     v_all = torch.from_numpy(nets.model.normalise_vertices(data.vertices))
-    if _coefficient_space(nets.net):  # the basis network trains on the frames' coefficients alone
+    coefficients = _coefficient_space(nets.net)
+    if coefficients:  # the basis network trains on the frames' coefficients alone
         x_all = _coefficients(nets.net, x_all, v_all, plan.device)
-    val_x = val_v = None
+    val_x = val_v = val_rest = None
     if data.val_patches is not None and dist.is_main:
         val_x = torch.from_numpy(np.ascontiguousarray(data.val_patches)).permute(0, 3, 1, 2)
         val_v = torch.from_numpy(nets.model.normalise_vertices(data.val_vertices))
-    val_rest = None
-    if val_x is not None and _coefficient_space(nets.net):  # the val losses from coefficients too
-        val_x, val_rest = _coefficients(nets.net, val_x, val_v, plan.device, residual=True)
+        if coefficients:  # the val losses from coefficients too
+            val_x, val_rest = _coefficients(nets.net, val_x, val_v, plan.device, residual=True)
     return _Batches(sampler, batch, n_batches, x_all, v_all, val_x, val_v, val_rest)
 
 
@@ -310,8 +310,11 @@ def _coefficients(net, x_u8, v, dev, chunk: int = 64, residual: bool = False):
     out, rest = [], []
     with torch.no_grad():
         for i in range(0, len(x_u8), chunk):
-            x = x_u8[i : i + chunk].to(dev).float() / 255.0
-            c, tex, geo = net.residual(x, v[i : i + chunk].to(dev))
+            x, vc = x_u8[i : i + chunk].to(dev).float() / 255.0, v[i : i + chunk].to(dev)
+            if not residual:  # the training frames: their coefficients, without expanding what the basis misses
+                out.append(net.coefficients(x, vc).float().cpu())
+                continue
+            c, tex, geo = net.residual(x, vc)
             out.append(c.float().cpu())
             rest.append(torch.stack([tex, geo], 1).float().cpu())
     return (torch.cat(out), torch.cat(rest)) if residual else torch.cat(out)
@@ -436,8 +439,8 @@ def epoch_seed(seed: int, epoch: int, rank: int) -> int:
     epoch's random stream is the one that initialised the network.  The earlier ``seed * 1_000_003 +
     epoch * 1_009 + rank`` gave epoch 0 of seed 0 the initialisation's own stream, and the reparameterisation
     noise of the first epoch was the numbers the weights were drawn from: on d14's mouth the basis VAE's
-    held-out MAE came out at 0.0219 that way in each of three runs, and at 0.0160-0.0166 in nine runs without
-    the replay."""
+    held-out MAE came out at 0.0205-0.0221 in each run that replayed it, and at 0.0159-0.0166 in ten runs
+    that did not (docs/models.md, "The basis VAE")."""
     state = np.random.SeedSequence([int(seed), int(epoch), int(rank)]).generate_state(1, np.uint64)[0]
     return int(state >> np.uint64(1))
 
