@@ -89,6 +89,8 @@ _FLOAT16_MIN_VALUES = 1 << 14  # store_float16: weight tensors of fewer values s
 _FLOAT16_MAX = 65504.0  # store_float16: a weight tensor with larger values stays float32
 _GRAM_COLUMNS = 1 << 15  # basis network: columns of the frames handled at once in float64
 _BASIS_FLOOR = 1e-8  # basis network: principal components of less variance than this share of the first are dropped
+_REFINE_LR = 0.05  # encode refinement: Adam's step in whitened latent units (the box is -4..+4)
+_REFINE_GRID_POINTS = 1 << 16  # encode refinement: the most grid points refine_grid may ask for
 LOGVAR_RANGE = (-30.0, 20.0)  # training: the posterior's log variance is clamped to this (sigma 3e-7 .. 2e4)
 #                               so that one bad step cannot sample a z of 1e30 (a run with Fourier features of z
 #                               at the decoder's input, tried and dropped, diverged to kl inf); trained runs
@@ -147,6 +149,10 @@ class VAEConfig:
     #                                   kl_weight), so one setting weighs the KL alike at every patch size
     checkpoint_seconds: float = 0.0  # write the checkpoint after an epoch only when this long has passed since
     #                                  the last one (and after the last epoch); 0: after every epoch
+    # Encoding (basis only): the encoder's mean is a guess that held-out frames make poor; refining it finds the
+    # latent whose decode is nearest the frame, as the gplvm model encodes (VAERegionModel.encode_batch).
+    refine_steps: int = 0  # Adam steps on each frame's latent after the encoder (0: the encoder's mean)
+    refine_grid: int = 0  # >0: also start from the nearest of a refine_grid ** latent_dim grid over the -4..+4 box
 
     def validate(self) -> None:
         """Raise ValueError naming the first field out of range."""
@@ -180,7 +186,7 @@ class VAEConfig:
         for name in ("residual_mean", "amp"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
-        for name in ("warmup_steps", "target_steps", "min_frames"):
+        for name in ("warmup_steps", "target_steps", "min_frames", "refine_steps", "refine_grid"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
@@ -200,6 +206,12 @@ class VAEConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+        if self.refine_grid ** self.latent_dim > _REFINE_GRID_POINTS:
+            raise ValueError(f"refine_grid: {self.refine_grid} ** {self.latent_dim} latent axes is more than "
+                             f"{_REFINE_GRID_POINTS} grid points; lower it or set it to 0")
+        if self.architecture != "basis" and (self.refine_steps or self.refine_grid):
+            raise ValueError("refine_steps: refining the latent needs the basis network (architecture 'basis'), "
+                             "where the distance to a frame costs one small matrix product; set it to 0")
         if self.architecture == "basis":
             if self.adversarial_weight > 0:
                 raise ValueError("adversarial_weight: the basis network trains on coefficients, not patches, so it "
@@ -254,11 +266,14 @@ PRESETS: dict[str, VAEConfig] = {
     # texture + geometry vector, the two weighted as the pca and gplvm models weigh them; the KL weight is
     # one over the patch's 3 H W values (the standard VAE's per-texel scale).  Warm-up, cosine decay,
     # clipping and the KL ramp as in cpu-conv.  Why: docs/models.md, "The basis VAE: the cpu preset since
-    # 2026-12-22".
+    # 2026-12-22".  Encoding refines the encoder's mean (50 Adam steps, and a start from the nearest point of
+    # a 32 x 32 grid): held-out MAE 3-19% lower on the 12 judged regions (docs/models.md, "Encoding by
+    # refinement").
     "cpu": VAEConfig(architecture="basis", basis_size=1024, mlp_hidden=(512, 256), texture_loss="l2",
                      texture_weight=1.0, geometry_weight=1.0, kl_weight_per_texel=1.0, adversarial_weight=0.0,
                      lr=1e-3, batch_size=32, epochs=100, target_steps=6000, lr_schedule="cosine", warmup_steps=100,
-                     grad_clip=1.0, kl_warmup=0.1, min_frames=48, min_gain=0.1, checkpoint_seconds=30.0),
+                     grad_clip=1.0, kl_warmup=0.1, min_frames=48, min_gain=0.1, checkpoint_seconds=30.0,
+                     refine_steps=50, refine_grid=32),
     # The cpu preset before the basis network (the demo head's VAEs are this): any clip in about 12 minutes
     # per region on 2 cores (about 2,500 steps of 8 frames, whatever the clip's length); the texture path works at 128x128 texels' worth (16,384) and adds the full-resolution
     # mean patch, so static detail keeps its sharpness.  Adam at 1e-3 (ten times the paper's rate: a CPU run
@@ -666,6 +681,7 @@ class VAERegionModel(RegionModel):
         self.latent_mean = np.zeros(config.latent_dim, np.float32)
         self.whiten = np.eye(config.latent_dim, dtype=np.float32)
         self._unwhiten = np.eye(config.latent_dim, dtype=np.float32)
+        self._grid = None  # refined_latents' grid: (what it was made for, points, decoded coefficients)
 
     # -- building and training support ---------------------------------------------------------------
     @classmethod
@@ -824,9 +840,87 @@ class VAERegionModel(RegionModel):
         return self.encode_batch(np.asarray(patch)[None], np.asarray(vertices)[None])[0]
 
     def encode_batch(self, patches: np.ndarray, vertices: np.ndarray) -> np.ndarray:
-        """(N, H, W, 3) patches and (N, V, 3) vertices -> (N, D) whitened posterior means."""
-        mu = self.encoder_means(np.asarray(patches), np.asarray(vertices))
+        """(N, H, W, 3) patches and (N, V, 3) vertices -> (N, D) whitened latents: the posterior means, or,
+        with ``refine_steps``, the latents refined from them (:meth:`refined_latents`)."""
+        patches, vertices = np.asarray(patches), np.asarray(vertices)
+        if self.config.refine_steps or self.config.refine_grid:
+            return self.refined_latents(patches, vertices)
+        mu = self.encoder_means(patches, vertices)
         return ((mu - self.latent_mean) @ self.whiten.astype(np.float64).T).astype(np.float32)
+
+    def refined_latents(self, patches: np.ndarray, vertices: np.ndarray, batch: int = 16) -> np.ndarray:
+        """(N, H, W, 3) patches and (N, V, 3) vertices -> (N, D) whitened latents whose decodes are nearest
+        the frames (basis network only).
+
+        Why: the encoder is one network's guess for every frame (an amortised posterior), and on frames
+        it did not train on the guess lands short of the decoder's best latent; on the 12 judged regions
+        the held-out texture MAE of the encoder's mean was 3-19% above the refined one's.  From two starts,
+        the encoder's mean and (``refine_grid``) the nearest point of a grid over the -4..+4 box, Adam
+        takes ``refine_steps`` steps on the joint squared error, and the nearest of the starts and their
+        ends wins (never further than the encoder's mean, then).  That error is the
+        training loss: the distance of the decoded coefficients to the frame's (what the basis misses is
+        the same for every latent).  Each frame's steps are its own (Adam works per element), so a
+        frame's latent does not depend on the others in the batch.
+        """
+        import torch
+
+        self._check_inputs(patches, vertices)
+        if not len(patches):
+            return np.zeros((0, self.latent_dim), np.float32)
+        net, dev = self.net, self._device()
+        net.eval()
+        with torch.no_grad():
+            c = torch.cat([net.coefficients(_patches_to_tensor(patches[i : i + batch], dev),
+                                            torch.from_numpy(self.normalise_vertices(vertices[i : i + batch])).to(dev))
+                           for i in range(0, len(patches), batch)])
+            mean = torch.from_numpy(self.latent_mean).to(dev)
+            whiten = torch.from_numpy(self.whiten).to(dev)
+            unwhiten = torch.from_numpy(self._unwhiten).to(dev)
+            mu, _ = net.encode_coefficients(c)
+            starts = [(mu - mean) @ whiten.T]
+            if self.config.refine_grid:
+                points, decoded = self._refine_grid(dev)
+                nearest = torch.cat([torch.cdist(c[i : i + 256], decoded).argmin(1) for i in range(0, len(c), 256)])
+                starts.append(points[nearest])
+
+        # All starts in one batch (each row's steps are its own); each frame keeps the nearest of its
+        # starts and their ends, so a refined latent is never further from the frame than the encoder's mean.
+        k = len(starts)
+        target = c.repeat(2 * k, 1)  # rows: each start's, and (refine_steps) each start's end
+        begun = torch.cat(starts)
+        w = begun.clone().requires_grad_(True)
+
+        def errors(w):
+            return (net.decode_coefficients(mean + w @ unwhiten.T) - target[: len(w)]).pow(2).sum(1)
+
+        if self.config.refine_steps:
+            opt = torch.optim.Adam([w], lr=_REFINE_LR)
+            with torch.enable_grad():
+                for _ in range(self.config.refine_steps):
+                    (w.grad,) = torch.autograd.grad(errors(w).sum(), [w])
+                    opt.step()
+            w = torch.cat([begun, w.detach()])
+            k *= 2
+        with torch.no_grad():
+            best = errors(w).reshape(k, len(c)).argmin(0)
+            w = w.detach().reshape(k, len(c), self.latent_dim)[best, torch.arange(len(c), device=dev)]
+        return w.float().cpu().numpy()
+
+    def _refine_grid(self, device):
+        """The whitened grid points over the -4..+4 box and their decoded coefficients, made on first use
+        and kept for as long as the grid's size, the whitening, the device and the decoder's weights are the
+        same (a tensor's ``_version`` counts its in-place updates: an optimiser step or ``load_state_dict``)."""
+        import torch
+
+        weights = tuple(t._version for t in self.net.dec.parameters())
+        key = (self.config.refine_grid, self.latent_mean.tobytes(), self._unwhiten.tobytes(), str(device), weights)
+        if self._grid is None or self._grid[0] != key:
+            axis = torch.linspace(-LATENT_BOUND, LATENT_BOUND, self.config.refine_grid, device=device)
+            points = torch.cartesian_prod(*[axis] * self.latent_dim).reshape(-1, self.latent_dim)
+            raw = torch.from_numpy(self.latent_mean).to(device) + points @ torch.from_numpy(self._unwhiten).to(device).T
+            with torch.no_grad():
+                self._grid = (key, points, self.net.decode_coefficients(raw))
+        return self._grid[1:]
 
     def _config(self) -> dict[str, Any]:
         return {"preset": self.preset, "patch_shape": list(self.patch_shape), "vertex_count": self.vertex_count,

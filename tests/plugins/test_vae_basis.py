@@ -158,3 +158,132 @@ def test_held_out_losses_from_coefficients_and_the_rest_are_the_full_size_ones(m
     # leaves out a cross term of the two parts, which the sum cancels.
     assert got_tex + got_geo == pytest.approx(want_tex + want_geo, rel=1e-4)
     assert got_tex == pytest.approx(want_tex, rel=0.05) and got_geo == pytest.approx(want_geo, rel=0.3)
+
+
+# -- encoding by refinement (refine_steps, refine_grid) ------------------------------------------------------
+def _frames(n: int, seed: int):
+    """Frames on a curved 1-D path (a blink, say) with noise: the held-out ones lie between training ones."""
+    rng = np.random.default_rng(11)
+    base = rng.uniform(0.3, 0.7, (H, W, 3))
+    d1, d2 = rng.uniform(-0.25, 0.25, (2, H, W, 3))
+    dv1, dv2 = rng.normal(size=(2, V, 3))
+    a = np.random.default_rng(seed).uniform(-1, 1, n)
+    noise = np.random.default_rng(seed + 1)
+    patches = base + a[:, None, None, None] * d1 + (a**2)[:, None, None, None] * d2
+    patches = np.clip(patches + noise.normal(scale=0.01, size=patches.shape), 0, 1).astype(np.float32)
+    verts = (a[:, None, None] * dv1 + (a**2)[:, None, None] * dv2).astype(np.float32)
+    return patches, verts
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    """A basis VAE fitted (plain autoencoder steps, no KL) to 40 frames, whitened on them."""
+    import torch
+
+    torch.manual_seed(1)
+    patches, verts = _frames(40, seed=1)
+    m = VAERegionModel.create(_cfg(basis_size=39), patches, verts, preset="cpu")
+    net = m.net
+    x, v = _tensors(m, patches, verts)
+    with torch.no_grad():
+        c = net.coefficients(x, v)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(400):
+        opt.zero_grad()
+        out, _, _, _ = net(c, None, sample=False)
+        (out - c).pow(2).sum(1).mean().backward()
+        opt.step()
+    net.eval()
+    m.fit_whitening(patches, verts)
+    return m
+
+
+def _refining(model, steps: int, grid: int):
+    import copy
+
+    out = copy.deepcopy(model)
+    out.config = dataclasses.replace(model.config, refine_steps=steps, refine_grid=grid)
+    return out
+
+
+def _joint_errors(model, z, patches, verts) -> np.ndarray:
+    """Per frame squared error of the decoded joint vector (what refinement lowers)."""
+    import torch
+
+    net = model.net
+    x, v = _tensors(model, patches, verts)
+    raw = torch.from_numpy(model.latent_mean + np.asarray(z, np.float32) @ model._unwhiten.T)
+    with torch.no_grad():
+        return (net.decode_coefficients(raw) - net.coefficients(x, v)).pow(2).sum(1).numpy()
+
+
+def test_refined_latents_are_nearer_held_out_frames_than_the_encoder_means(fitted):
+    patches, verts = _frames(12, seed=7)
+    plain = _refining(fitted, 0, 0).encode_batch(patches, verts)
+    refined = fitted.encode_batch(patches, verts)  # the preset's refinement
+    assert fitted.config.refine_steps > 0 and fitted.config.refine_grid > 0
+    e0, e1 = _joint_errors(fitted, plain, patches, verts), _joint_errors(fitted, refined, patches, verts)
+    assert np.all(e1 <= e0 * (1 + 1e-5))  # never further: the encoder's mean is one of the candidates
+    assert e1.mean() < 0.8 * e0.mean()
+    # and so the reconstructed patches are nearer too
+    t0 = np.abs(fitted.decode_batch(plain)[0] - patches).mean()
+    t1 = np.abs(fitted.decode_batch(refined)[0] - patches).mean()
+    assert t1 < t0
+
+
+def test_without_refinement_encode_is_the_whitened_encoder_mean(fitted):
+    patches, verts = _frames(5, seed=9)
+    plain = _refining(fitted, 0, 0)
+    mu = plain.encoder_means(patches, verts)
+    want = (mu - plain.latent_mean) @ plain.whiten.astype(np.float64).T
+    np.testing.assert_allclose(plain.encode_batch(patches, verts), want, atol=1e-6)
+
+
+def test_a_frames_refined_latent_does_not_depend_on_its_batch(fitted):
+    patches, verts = _frames(9, seed=13)
+    together = fitted.encode_batch(patches, verts)
+    alone = np.stack([fitted.encode(p, v) for p, v in zip(patches, verts, strict=True)])
+    np.testing.assert_allclose(together, alone, atol=1e-4)
+    assert fitted.encode_batch(patches[:0], verts[:0]).shape == (0, 2)
+
+
+@pytest.mark.parametrize(("steps", "grid"), [(0, 9), (50, 32)])
+def test_a_quarter_turn_of_the_latents_turns_the_refined_ones(fitted, steps, grid):
+    """The grid is symmetric under a quarter turn and Adam under swapping and negating axes, so a rotated
+    model's refined latents are the rotated ones (a grid kept from before the turn would not give this)."""
+    patches, verts = _frames(8, seed=17)
+    m = _refining(fitted, steps, grid)
+    before = m.encode_batch(patches, verts)
+    turn = np.array([[0.0, -1.0], [1.0, 0.0]])
+    after = m.rotated(turn).encode_batch(patches, verts)
+    np.testing.assert_allclose(after, before @ turn.T, atol=1e-4)
+
+
+def test_refinement_settings_are_checked_by_name():
+    with pytest.raises(ValueError, match="refine_steps"):
+        dataclasses.replace(VAEConfig.preset("cpu-conv"), refine_steps=10).validate()
+    with pytest.raises(ValueError, match="refine_steps"):
+        _cfg(refine_steps=-1).validate()
+    with pytest.raises(ValueError, match="refine_grid"):
+        _cfg(refine_grid=300).validate()
+    legacy = _cfg().to_dict()
+    for key in ("refine_steps", "refine_grid"):
+        legacy.pop(key)
+    cfg = VAEConfig.from_dict(legacy)  # a basis model saved before refinement encodes as it did
+    assert cfg.refine_steps == 0 and cfg.refine_grid == 0
+
+
+def test_refinement_follows_a_decoder_that_trained_on(fitted, tmp_path):
+    """Encode, train the decoder a little more, encode again: the same as a freshly loaded model's."""
+    import torch
+
+    patches, verts = _frames(6, seed=19)
+    m = _refining(fitted, 0, 32)
+    first = m.encode_batch(patches, verts)
+    with torch.no_grad():
+        for p in m.net.dec.parameters():
+            p.mul_(1.5)
+    again = m.encode_batch(patches, verts)
+    fresh = VAERegionModel.load(m.save(tmp_path / "m")).encode_batch(patches, verts)
+    np.testing.assert_allclose(again, fresh, atol=1e-5)
+    assert np.abs(again - first).max() > 1e-3
