@@ -57,6 +57,7 @@ VAE_VS_PCA = 1.25  # the VAE's val texture MAE at most this times PCA-20D's
 VAE_VS_MEAN = 0.8  # ... and at most this times the mean patch's
 STEP_SPIKE = 10.0  # ... and no training step's loss above this times its epoch's median
 _TRAIN_DIR, _EVAL_DIR, _FIG_DIR, _HEADS_DIR = "train", "eval", "figures", "heads"
+VERDICTS_FIGURE = "campaign.png"  # OUT/: the checks per region (verdicts_figure)
 
 
 @dataclass(frozen=True)
@@ -375,11 +376,66 @@ def markdown(rows: list[dict[str, Any]], st: Settings, argv: list[str]) -> str:
                        f"{_num(reg.get('reported', {}).get('nearest_training_vs_pca'), '.2f')} |")
     figs = {row["clip"]: sorted((st.out / row["clip"] / _FIG_DIR).glob("*.png"), key=_figure_order)
             for row in rows if "error" not in row}
+    if (st.out / VERDICTS_FIGURE).is_file():
+        out += ["", f"![the checks, per region]({VERDICTS_FIGURE})"]
     if any(figs.values()):
         out += ["", "## Figures", ""]
         out += [f"- {clip}: " + ", ".join(f"[{p.stem}]({p.relative_to(st.out).as_posix()})" for p in pngs)
                 for clip, pngs in figs.items() if pngs]
     return "\n".join(out) + "\n"
+
+
+def verdicts_figure(rows: list[dict[str, Any]], path: Path) -> Path | None:
+    """OUT/campaign.png: the checks per region in three panels (VAE / PCA-20D val MAE against its limit,
+    with the nearest training patch's ratio beside it; VAE / mean-patch val MAE against its limit; the
+    sharpness scores of the three models).  Numbers only, no patch of the data, so it can travel where the
+    data may not.  None (and nothing written) when no clip has a region yet."""
+    regions = [(f"{row['clip'].rsplit('_', 1)[-1]} {name}", reg) for row in rows if "error" not in row
+               for name, reg in row["regions"].items()]
+    if not regions:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    def value(reg: dict[str, Any], check: str, i: int | None = None) -> float:
+        v = reg["checks"][check]["value"]
+        v = v if i is None else v[i]
+        return np.nan if v is None else float(v)
+
+    labels = [label if reg["judged"] else f"{label} (not judged)" for label, reg in regions]
+    x = np.arange(len(regions))
+    fig, axes = plt.subplots(3, 1, figsize=(max(6.0, 0.55 * len(regions) + 2), 8.5), sharex=True)
+    ax = axes[0]
+    ax.bar(x - 0.2, [value(r, "vae_vs_pca") for _, r in regions], 0.4, label="VAE", color="tab:blue")
+    ax.bar(x + 0.2, [np.nan if r["reported"].get("nearest_training_vs_pca") is None
+                     else r["reported"]["nearest_training_vs_pca"] for _, r in regions], 0.4,
+           label="nearest training patch", color="tab:gray")
+    ax.axhline(VAE_VS_PCA, color="tab:red", ls="--", label=f"limit {VAE_VS_PCA}")
+    ax.set_ylabel("val MAE / PCA-20D's")
+    ax.legend(fontsize=8, loc="lower left", bbox_to_anchor=(0, 1), ncol=3, frameon=False)
+    ax = axes[1]
+    ax.bar(x, [value(r, "vae_vs_mean_patch") for _, r in regions], 0.5, color="tab:blue")
+    ax.axhline(VAE_VS_MEAN, color="tab:red", ls="--", label=f"limit {VAE_VS_MEAN}")
+    ax.set_ylabel("VAE val MAE / mean patch's")
+    ax.legend(fontsize=8, loc="lower left", bbox_to_anchor=(0, 1), ncol=3, frameon=False)
+    ax = axes[2]
+    for i, (model, colour) in enumerate((("VAE", "tab:blue"), ("PCA-20D", "tab:orange"), ("GPLVM", "tab:green"))):
+        ax.bar(x + (i - 1) * 0.27, [value(r, "sharper_than_pca_and_gplvm", i) for _, r in regions], 0.27,
+               label=model, color=colour)
+    ax.set_ylabel("val sharpness score |ratio - 1|\n(lower is sharper)")
+    ax.legend(fontsize=8, loc="lower left", bbox_to_anchor=(0, 1), ncol=3, frameon=False)
+    ax.set_xticks(x)
+    ax.set_xticklabels(labels, rotation=45, ha="right", fontsize=8)
+    for a in axes:
+        a.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
 
 
 def _figure_order(p: Path) -> tuple[int, str]:
@@ -473,6 +529,7 @@ def run(clips: list[Clip], st: Settings, argv: list[str]) -> tuple[list[dict[str
                              region, vae, mean, 100 * (1 - vae / mean))
         log.info("%s: finished in %.0f s", clip.name, time.perf_counter() - t0)
         _write_json(st.out / "campaign.json", {"argv": argv, "settings": _settings_json(st), "clips": rows})
+        verdicts_figure(rows, st.out / VERDICTS_FIGURE)
         _write_text(st.out / "campaign.md", markdown(rows, st, argv))
     return rows, problems
 

@@ -67,6 +67,8 @@ def test_a_campaign_trains_every_model_evaluates_and_writes_the_tables(ran):
     for model in campaign.MODELS:
         assert json.loads((out / "clip_d1" / "eval" / f"{model}.json").read_text())["mouth"]["model"] == model
     assert (out / "clip_d1" / "figures" / "sharpness.png").is_file()
+    # the checks per region, as numbers drawn (no patch of the data in it)
+    assert (out / "campaign.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and "(campaign.png)" in md
     log = (out / "campaign.log").read_text()
     assert "mouth: train vae" in log and "eval vae" in log and "epoch 1:" in log  # the VAE's per-epoch losses
 
@@ -211,3 +213,12 @@ def test_min_vae_gain_sets_the_exit_status(ran, tmp_path, capsys):
     assert "beats the mean patch's" in capsys.readouterr().err
     assert campaign.main([*base, "--min-vae-gain", "0.6"]) == 1
     assert "does not beat the mean patch's" in capsys.readouterr().err
+
+
+def test_the_verdicts_figure_draws_what_is_missing_as_gaps_and_nothing_for_failed_clips(tmp_path):
+    checks = campaign.verdicts({"vae": {"texture_mae": {"val": 0.02}}}, mean_val=None)  # all values None but one
+    region = {"judged": False, "checks": checks, "reported": {"nearest_training_vs_pca": None}}
+    rows = [{"clip": "clip_d1", "regions": {"mouth": region}}, {"clip": "clip_d2", "error": "no face"}]
+    assert campaign.verdicts_figure(rows, tmp_path / "a.png") == tmp_path / "a.png"
+    assert (tmp_path / "a.png").stat().st_size > 1000
+    assert campaign.verdicts_figure(rows[1:], tmp_path / "b.png") is None and not (tmp_path / "b.png").exists()
