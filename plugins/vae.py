@@ -44,6 +44,14 @@ worked at 16,384 texels and capped its sharpness).  On the held-out frames of d1
 reaches a texture MAE of 0.0174 where the conv network reached 0.0203, in 65 s instead of 511 s
 (docs/models.md, "The basis VAE: the cpu preset since 2026-12-22").
 
+The basis network's ``encode`` refines the encoder's mean (``refine_steps``, ``refine_grid``; the cpu
+preset's 50 and 32): from it and from the nearest point of a grid over the -4..+4 box, Adam moves each
+frame's latent to where its decode is nearest the frame, as the gplvm model encodes.  The encoder is one
+network's guess for every frame and lands short of the decoder's best latent on frames it did not train
+on: refined, the held-out texture MAE of the 12 judged regions fell by 6-23% (docs/models.md, "Encoding by
+refinement").  The distance costs one small matrix product in coefficient space, so the conv network
+(whose distance needs a full decode) does not offer it.
+
 The ``cpu-conv`` recipe (issue 10: the one tuned on one clip at texture 256 did not carry over to other
 performers at the default 512).  ``residual_mean``: the decoder adds its output to the training frames' mean patch (in
 logits, at full resolution), so a run starts at the mean patch's error rather than at grey and the static
@@ -213,9 +221,6 @@ class VAEConfig:
             raise ValueError("refine_steps: refining the latent needs the basis network (architecture 'basis'), "
                              "where the distance to a frame costs one small matrix product; set it to 0")
         if self.architecture == "basis":
-            if self.adversarial_weight > 0:
-                raise ValueError("adversarial_weight: the basis network trains on coefficients, not patches, so it "
-                                 "has no adversarial term; set it to 0 or use architecture 'conv'")
             if self.texture_loss != "l2":
                 raise ValueError("texture_loss: the basis network's loss is the squared error of the coefficients "
                                  "(an L2 on the texels); set it to 'l2'")
@@ -267,13 +272,23 @@ PRESETS: dict[str, VAEConfig] = {
     # one over the patch's 3 H W values (the standard VAE's per-texel scale).  Warm-up, cosine decay,
     # clipping and the KL ramp as in cpu-conv.  Why: docs/models.md, "The basis VAE: the cpu preset since
     # 2026-12-22".  Encoding refines the encoder's mean (50 Adam steps, and a start from the nearest point of
-    # a 32 x 32 grid): held-out MAE 3-19% lower on the 12 judged regions (docs/models.md, "Encoding by
+    # a 32 x 32 grid): held-out MAE 6-23% lower on the 12 judged regions (docs/models.md, "Encoding by
     # refinement").
     "cpu": VAEConfig(architecture="basis", basis_size=1024, mlp_hidden=(512, 256), texture_loss="l2",
                      texture_weight=1.0, geometry_weight=1.0, kl_weight_per_texel=1.0, adversarial_weight=0.0,
                      lr=1e-3, batch_size=32, epochs=100, target_steps=6000, lr_schedule="cosine", warmup_steps=100,
                      grad_clip=1.0, kl_warmup=0.1, min_frames=48, min_gain=0.1, checkpoint_seconds=30.0,
                      refine_steps=50, refine_grid=32),
+    # The cpu preset with an adversarial term over coefficients (CoefficientDiscriminator) for the second
+    # half of the steps: the discriminator judges decodes between two training frames' latents, so the
+    # decoder learns to give sharp patches there instead of averages.  Sharper held out, at a few percent
+    # of texture MAE: docs/models.md, "An adversarial term for the basis VAE".
+    "cpu-adversarial": VAEConfig(architecture="basis", basis_size=1024, mlp_hidden=(512, 256), texture_loss="l2",
+                                 texture_weight=1.0, geometry_weight=1.0, kl_weight_per_texel=1.0,
+                                 adversarial_weight=3e-5, adversarial_start=0.5, lr=1e-3, batch_size=32, epochs=100,
+                                 target_steps=6000, lr_schedule="cosine", warmup_steps=100, grad_clip=1.0,
+                                 kl_warmup=0.1, min_frames=48, min_gain=0.1, checkpoint_seconds=30.0,
+                                 refine_steps=50, refine_grid=32),
     # The cpu preset before the basis network (the demo head's VAEs are this): any clip in about 12 minutes
     # per region on 2 cores (about 2,500 steps of 8 frames, whatever the clip's length); the texture path works at 128x128 texels' worth (16,384) and adds the full-resolution
     # mean patch, so static detail keeps its sharpness.  Adam at 1e-3 (ten times the paper's rate: a CPU run
@@ -487,7 +502,8 @@ def nets():
 
 @functools.cache
 def basis_net():
-    """The basis network's torch module class (imported on first use): ``BasisVAENet``."""
+    """The basis network's torch module classes (imported on first use): ``(BasisVAENet,
+    CoefficientDiscriminator)``."""
     import torch
     from torch import nn
 
@@ -627,12 +643,35 @@ def basis_net():
             return {"texture": (total - geo_sq).clamp_min(0.0).mean() / self.texels,
                     "geometry": geo_sq.mean() / self.texels}
 
-    return BasisVAENet
+        def between(self, mu):
+            """(B, D) latents -> (B, basis_size) decodes at a uniform random point between each latent and
+            the next one in the batch: what the adversarial term judges (a cross-fade of two frames is
+            exactly what a sharp decoder should not give there)."""
+            a = torch.rand(len(mu), 1, device=mu.device, dtype=mu.dtype)
+            return self.decode_coefficients(a * mu + (1 - a) * mu.roll(1, 0))
+
+    class CoefficientDiscriminator(nn.Module):
+        """The basis network's discriminator: an MLP over a frame's coefficients (in units of the training
+        frames' RMS coefficient, ``coefficient_scale``, saved with it) to one logit."""
+
+        def __init__(self, cfg: VAEConfig, basis_size: int) -> None:
+            super().__init__()
+            self.register_buffer("coefficient_scale", torch.ones(()))
+            widths = [basis_size, *cfg.mlp_hidden]
+            layers: list[nn.Module] = []
+            for a, b in zip(widths[:-1], widths[1:], strict=True):
+                layers += [nn.Linear(a, b), nn.LeakyReLU(cfg.leak)]
+            self.body = nn.Sequential(*layers, nn.Linear(widths[-1], 1))
+
+        def forward(self, c):
+            return self.body(c / self.coefficient_scale)
+
+    return BasisVAENet, CoefficientDiscriminator
 
 
 def build_net(cfg: VAEConfig, patch_shape: tuple[int, int], vertex_count: int):
     """The network ``cfg.architecture`` names, untrained."""
-    cls = basis_net() if cfg.architecture == "basis" else nets()[0]
+    cls = basis_net()[0] if cfg.architecture == "basis" else nets()[0]
     return cls(cfg, patch_shape, vertex_count)
 
 
@@ -741,7 +780,12 @@ class VAERegionModel(RegionModel):
         self.net.mean_logit.copy_(torch.from_numpy(logit))
 
     def make_discriminator(self):
-        """A fresh PatchGAN discriminator for this model's config (used only in training)."""
+        """A fresh discriminator for this model's config (used only in training): PatchGAN over patches, or
+        for the basis network an MLP over coefficients."""
+        if self.config.architecture == "basis":
+            disc = basis_net()[1](self.config, self.config.basis_size)
+            disc.coefficient_scale.copy_(self.net.coefficient_scale)
+            return disc
         _, PatchDiscriminator = nets()
         return PatchDiscriminator(self.config)
 
@@ -854,13 +898,14 @@ class VAERegionModel(RegionModel):
 
         Why: the encoder is one network's guess for every frame (an amortised posterior), and on frames
         it did not train on the guess lands short of the decoder's best latent; on the 12 judged regions
-        the held-out texture MAE of the encoder's mean was 3-19% above the refined one's.  From two starts,
-        the encoder's mean and (``refine_grid``) the nearest point of a grid over the -4..+4 box, Adam
-        takes ``refine_steps`` steps on the joint squared error, and the nearest of the starts and their
-        ends wins (never further than the encoder's mean, then).  That error is the
-        training loss: the distance of the decoded coefficients to the frame's (what the basis misses is
-        the same for every latent).  Each frame's steps are its own (Adam works per element), so a
-        frame's latent does not depend on the others in the batch.
+        refining took the held-out texture MAE 6-23% below the encoder's mean's.
+
+        From two starts, the encoder's mean and (``refine_grid``) the nearest point of a grid over the
+        -4..+4 box, Adam takes ``refine_steps`` steps on the joint squared error; the nearest of the
+        starts and their ends wins, so a refined latent is never further than the encoder's mean.  That
+        error is the training loss: the distance of the decoded coefficients to the frame's (what the
+        basis misses is the same for every latent).  Each frame's steps are its own (Adam works per
+        element), so a frame's latent does not depend on the others in the batch.
         """
         import torch
 
@@ -883,8 +928,7 @@ class VAERegionModel(RegionModel):
                 nearest = torch.cat([torch.cdist(c[i : i + 256], decoded).argmin(1) for i in range(0, len(c), 256)])
                 starts.append(points[nearest])
 
-        # All starts in one batch (each row's steps are its own); each frame keeps the nearest of its
-        # starts and their ends, so a refined latent is never further from the frame than the encoder's mean.
+        # All starts in one batch (each row's steps are its own), then each frame's nearest row.
         k = len(starts)
         target = c.repeat(2 * k, 1)  # rows: each start's, and (refine_steps) each start's end
         begun = torch.cat(starts)

@@ -368,17 +368,24 @@ def _epoch(ctx: TrainingContext, plan: _Plan, nets: _Nets, b: _Batches, epoch: i
 
 
 def vae_losses(cfg: VAEConfig, net, x, v) -> tuple[Any, dict[str, Any]]:
-    """One forward pass: (generator outputs, reconstruction and KL terms); kept apart so tests can poison it.
+    """One forward pass: (what the discriminator judges as fake, reconstruction and KL terms); kept apart so
+    tests can poison it.
 
     ``x`` (B, 3, H, W) in [0, 1], ``v`` (B, 3V) normalised vertices; for the basis network ``x`` is the
-    frames' (B, basis_size) coefficients, and the terms are its :meth:`coefficient_terms`.
+    frames' (B, basis_size) coefficients, and the terms are its :meth:`coefficient_terms`.  The fakes are the
+    reconstructions, or for the basis network with an adversarial term its decodes between the batch's
+    latents (``BasisVAENet.between``): its reconstructions of training frames are near exact already, and
+    where it blurs is between them.
     """
     import torch
     import torch.nn.functional as F
 
     tex, geo, mu, logvar = net(x, v)
     if geo is None:  # the basis network's coefficients
-        terms = getattr(net, "module", net).coefficient_terms(tex, x)
+        inner = getattr(net, "module", net)
+        terms = inner.coefficient_terms(tex, x)
+        if cfg.adversarial_weight > 0:
+            tex = inner.between(mu)
     else:
         terms = {"texture": F.l1_loss(tex, x) if cfg.texture_loss == "l1" else F.mse_loss(tex, x),
                  "geometry": F.mse_loss(geo, v)}

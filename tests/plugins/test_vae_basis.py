@@ -104,8 +104,6 @@ def test_parameter_count_without_torch_matches_the_network(model):
 
 
 def test_settings_the_basis_network_cannot_honour_are_refused_by_name():
-    with pytest.raises(ValueError, match="adversarial_weight"):
-        _cfg(adversarial_weight=0.01).validate()
     with pytest.raises(ValueError, match="texture_loss"):
         _cfg(texture_loss="l1").validate()
     with pytest.raises(ValueError, match="architecture"):
@@ -114,6 +112,29 @@ def test_settings_the_basis_network_cannot_honour_are_refused_by_name():
         _cfg(basis_size=0).validate()
     with pytest.raises(ValueError, match="mlp_hidden"):
         VAEConfig.from_dict({**_cfg().to_dict(), "mlp_hidden": 64})
+
+
+def test_the_discriminator_judges_coefficients_and_the_fakes_lie_between_frames(model, frames):
+    import torch
+
+    disc = model.make_discriminator()
+    assert float(disc.coefficient_scale) == float(model.net.coefficient_scale) > 0
+    patches, verts = frames
+    x, v = _tensors(model, patches, verts)
+    with torch.no_grad():
+        c = model.net.coefficients(x, v)
+        assert tuple(disc(c).shape) == (N, 1)
+        mu, _ = model.net.encode_coefficients(c)
+        same = model.net.between(mu[:1].repeat(4, 1))  # between a latent and itself: its decode
+        np.testing.assert_allclose(same.numpy(), model.net.decode_coefficients(mu[:1]).repeat(4, 1).numpy(),
+                                   rtol=1e-5, atol=1e-6)
+        two = torch.stack([mu[0], mu[1]])
+        torch.manual_seed(0)
+        fake = model.net.between(two)  # row 0 between mu[0] and mu[1], row 1 between mu[1] and mu[0]
+        torch.manual_seed(0)
+        a = torch.rand(2, 1)
+        want = model.net.decode_coefficients(a * two + (1 - a) * two.roll(1, 0))
+    np.testing.assert_allclose(fake.numpy(), want.numpy(), rtol=1e-6)
 
 
 def test_a_config_saved_before_the_architecture_key_is_the_conv_network():

@@ -61,7 +61,8 @@ def make_dataset(root, n_train: int = 64, n_val: int = 12, still: bool = False, 
     return root, patches[:n_train], patches[n_train:]
 
 
-@pytest.mark.parametrize(("preset", "epochs", "architecture"), [("cpu", 60, "basis"), ("cpu-conv", 12, "conv")])
+@pytest.mark.parametrize(("preset", "epochs", "architecture"),
+                         [("cpu", 60, "basis"), ("cpu-adversarial", 60, "basis"), ("cpu-conv", 12, "conv")])
 def test_the_cpu_recipe_beats_the_mean_patch_by_30_percent_on_held_out_frames(tmp_path, preset, epochs, architecture):
     from facerig_plugins.vae import VAERegionModel
 
@@ -76,6 +77,44 @@ def test_the_cpu_recipe_beats_the_mean_patch_by_30_percent_on_held_out_frames(tm
     assert vae_mae <= 0.7 * mean_mae, (vae_mae, mean_mae)
     # No step's loss far above its epoch's median (the spikes of the old recipe: 10-60x).
     assert max(h["max_step_over_median"] for h in summary["history"]) < 10
+
+
+def test_the_adversarial_basis_run_checkpoints_its_discriminator_and_resumes_exactly(tmp_path, monkeypatch):
+    """cpu-adversarial cut off after 25 of 40 epochs (the discriminator joined at epoch 20) and resumed: the
+    same weights as the run that was not cut off."""
+    import dataclasses
+
+    from safetensors.numpy import load_file
+
+    from facerig.models.training import CHECKPOINT_FILE, TRAIN_DIR, load_checkpoint
+    from facerig_plugins import vae, vae_training
+
+    ds, _, _ = make_dataset(tmp_path / "ds")
+    monkeypatch.setitem(vae.PRESETS, "cpu-adversarial",
+                        dataclasses.replace(vae.PRESETS["cpu-adversarial"], checkpoint_seconds=0.0))
+    straight = train_region(ds, "mouth", "vae", tmp_path / "a", preset="cpu-adversarial", epochs=40, progress=False)
+    assert straight["history"][-1]["discriminator"] > 0 and straight["history"][19]["discriminator"] == 0
+
+    real_epoch = vae_training._epoch
+
+    def cut_off(ctx, plan, nets, b, epoch, bar):
+        if epoch == 25:
+            raise KeyboardInterrupt
+        return real_epoch(ctx, plan, nets, b, epoch, bar)
+
+    monkeypatch.setattr(vae_training, "_epoch", cut_off)
+    with pytest.raises(KeyboardInterrupt):
+        train_region(ds, "mouth", "vae", tmp_path / "b", preset="cpu-adversarial", epochs=40, progress=False)
+    tensors, meta = load_checkpoint(tmp_path / "b" / TRAIN_DIR / "mouth" / CHECKPOINT_FILE)
+    assert any(k.startswith("disc.") for k in tensors) and "opt_d" in meta and meta["steps"] == 25 * 2
+    monkeypatch.setattr(vae_training, "_epoch", real_epoch)
+    resumed = train_region(ds, "mouth", "vae", tmp_path / "b", epochs=40, resume=True, progress=False)
+    assert resumed["resumed_from_epoch"] == 25
+    a = load_file(str(tmp_path / "a" / "regions" / "mouth" / "model.safetensors"))
+    b = load_file(str(tmp_path / "b" / "regions" / "mouth" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6, err_msg=k)
 
 
 def test_too_few_frames_and_a_run_that_learned_nothing_are_refused(tmp_path):
