@@ -259,36 +259,34 @@ class VAEConfig:
         return cfg
 
 
+# CPU (issue 10): the basis network (BasisVAENet), trained on the coefficients of the training frames'
+# principal components, so a step costs milliseconds however large the patch: 6,000 steps of 32 frames
+# in about a minute a region on 2 cores (batch 16 let one step of d9's mouth reach 15.5x its epoch's
+# median as the KL ramp ended; 32: 2.3).  The reconstruction loss is the squared error of the joint
+# texture + geometry vector, the two weighted as the pca and gplvm models weigh them; the KL weight is
+# one over the patch's 3 H W values (the standard VAE's per-texel scale).  Warm-up, cosine decay,
+# clipping and the KL ramp as in cpu-conv.  Why: docs/models.md, "The basis VAE: the cpu preset since
+# 2026-12-22".  Encoding refines the encoder's mean (50 Adam steps, and a start from the nearest point of
+# a 32 x 32 grid): held-out MAE 6-23% lower on the 12 judged regions (docs/models.md, "Encoding by
+# refinement").
+_CPU = VAEConfig(architecture="basis", basis_size=1024, mlp_hidden=(512, 256), texture_loss="l2",
+                 texture_weight=1.0, geometry_weight=1.0, kl_weight_per_texel=1.0, adversarial_weight=0.0,
+                 lr=1e-3, batch_size=32, epochs=100, target_steps=6000, lr_schedule="cosine", warmup_steps=100,
+                 grad_clip=1.0, kl_warmup=0.1, min_frames=48, min_gain=0.1, checkpoint_seconds=30.0,
+                 refine_steps=50, refine_grid=32)
+
 PRESETS: dict[str, VAEConfig] = {
     # The paper's network and schedule; widths capped so the VAE has ~9.6 M parameters (§6).  On CUDA the
     # forward passes run in bfloat16 autocast (``amp``): float16's range needs a loss scaler with a GAN and
     # batch norm, bfloat16's does not.
     "paper": VAEConfig(amp=True, min_frames=48, min_gain=0.1),
-    # CPU (issue 10): the basis network (BasisVAENet), trained on the coefficients of the training frames'
-    # principal components, so a step costs milliseconds however large the patch: 6,000 steps of 32 frames
-    # in about a minute a region on 2 cores (batch 16 let one step of d9's mouth reach 15.5x its epoch's
-    # median as the KL ramp ended; 32: 2.3).  The reconstruction loss is the squared error of the joint
-    # texture + geometry vector, the two weighted as the pca and gplvm models weigh them; the KL weight is
-    # one over the patch's 3 H W values (the standard VAE's per-texel scale).  Warm-up, cosine decay,
-    # clipping and the KL ramp as in cpu-conv.  Why: docs/models.md, "The basis VAE: the cpu preset since
-    # 2026-12-22".  Encoding refines the encoder's mean (50 Adam steps, and a start from the nearest point of
-    # a 32 x 32 grid): held-out MAE 6-23% lower on the 12 judged regions (docs/models.md, "Encoding by
-    # refinement").
-    "cpu": VAEConfig(architecture="basis", basis_size=1024, mlp_hidden=(512, 256), texture_loss="l2",
-                     texture_weight=1.0, geometry_weight=1.0, kl_weight_per_texel=1.0, adversarial_weight=0.0,
-                     lr=1e-3, batch_size=32, epochs=100, target_steps=6000, lr_schedule="cosine", warmup_steps=100,
-                     grad_clip=1.0, kl_warmup=0.1, min_frames=48, min_gain=0.1, checkpoint_seconds=30.0,
-                     refine_steps=50, refine_grid=32),
+    # CPU (issue 10): the basis network; why each setting: _CPU above.
+    "cpu": _CPU,
     # The cpu preset with an adversarial term over coefficients (CoefficientDiscriminator) for the second
     # half of the steps: the discriminator judges decodes between two training frames' latents, so the
     # decoder learns to give sharp patches there instead of averages.  Sharper held out, at a few percent
     # of texture MAE: docs/models.md, "An adversarial term for the basis VAE".
-    "cpu-adversarial": VAEConfig(architecture="basis", basis_size=1024, mlp_hidden=(512, 256), texture_loss="l2",
-                                 texture_weight=1.0, geometry_weight=1.0, kl_weight_per_texel=1.0,
-                                 adversarial_weight=3e-5, adversarial_start=0.5, lr=1e-3, batch_size=32, epochs=100,
-                                 target_steps=6000, lr_schedule="cosine", warmup_steps=100, grad_clip=1.0,
-                                 kl_warmup=0.1, min_frames=48, min_gain=0.1, checkpoint_seconds=30.0,
-                                 refine_steps=50, refine_grid=32),
+    "cpu-adversarial": dataclasses.replace(_CPU, adversarial_weight=3e-5, adversarial_start=0.5),
     # The cpu preset before the basis network (the demo head's VAEs are this): any clip in about 12 minutes
     # per region on 2 cores (about 2,500 steps of 8 frames, whatever the clip's length); the texture path works at 128x128 texels' worth (16,384) and adds the full-resolution
     # mean patch, so static detail keeps its sharpness.  Adam at 1e-3 (ten times the paper's rate: a CPU run
