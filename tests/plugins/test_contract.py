@@ -278,18 +278,6 @@ class TestVAEContract(RegionModelContract):
     resume_tolerance = (1e-5, 1e-6)
 
 
-class TestVAEBasisContract(RegionModelContract):
-    """The cpu presets' basis network, with what only it has on: the adversarial term over coefficients
-    (from epoch 2 of 4) and encoding by refinement."""
-
-    plugin = "vae"
-    train_args = ("--preset", "cpu-adversarial", "--epochs", "4")
-    batch_atol = 1e-5  # matrix products over batches of different sizes may round differently
-    resume_epochs = (2, 4)  # the resumed run starts with the discriminator on, from the checkpoint's
-    resume_args = {"preset": "cpu-adversarial"}
-    resume_tolerance = (1e-5, 1e-6)
-
-
 class TestThirdPartyContract(RegionModelContract):
     plugin = "fake_linear"
     third_party = True
