@@ -505,6 +505,10 @@ def basis_net():
     import torch
     from torch import nn
 
+    def mlp(widths: list[int], leak: float) -> list[nn.Module]:
+        """[linear, LReLU] from each width to the next."""
+        return [m for a, b in zip(widths[:-1], widths[1:], strict=True) for m in (nn.Linear(a, b), nn.LeakyReLU(leak))]
+
     class BasisVAENet(nn.Module):
         """The cpu preset's VAE: MLPs over the coefficients of the training frames' principal components.
 
@@ -536,15 +540,11 @@ def basis_net():
             self.register_buffer("live", torch.zeros(r))  # 1 for the basis rows in use, 0 beyond the rank
             self.register_buffer("geometry_scale", torch.ones(()))
             self.register_buffer("coefficient_scale", torch.ones(()))
-            def mlp(widths: list[int]) -> list[nn.Module]:
-                """[linear, LReLU] from each width to the next."""
-                return [m for a, b in zip(widths[:-1], widths[1:], strict=True) for m in (nn.Linear(a, b), nn.LeakyReLU(leak))]
-
             hidden = list(cfg.mlp_hidden)
-            self.enc = nn.Sequential(*mlp([r, *hidden]))
+            self.enc = nn.Sequential(*mlp([r, *hidden], leak))
             self.fc_mu = nn.Linear(hidden[-1], cfg.latent_dim)
             self.fc_logvar = nn.Linear(hidden[-1], cfg.latent_dim)
-            self.dec = nn.Sequential(*mlp([cfg.latent_dim, *hidden[::-1]]), nn.Linear(hidden[0], r))
+            self.dec = nn.Sequential(*mlp([cfg.latent_dim, *hidden[::-1]], leak), nn.Linear(hidden[0], r))
 
         @torch.no_grad()
         def fit_basis(self, patches, verts) -> None:
@@ -655,11 +655,7 @@ def basis_net():
         def __init__(self, cfg: VAEConfig, basis_size: int) -> None:
             super().__init__()
             self.register_buffer("coefficient_scale", torch.ones(()))
-            widths = [basis_size, *cfg.mlp_hidden]
-            layers: list[nn.Module] = []
-            for a, b in zip(widths[:-1], widths[1:], strict=True):
-                layers += [nn.Linear(a, b), nn.LeakyReLU(cfg.leak)]
-            self.body = nn.Sequential(*layers, nn.Linear(widths[-1], 1))
+            self.body = nn.Sequential(*mlp([basis_size, *cfg.mlp_hidden], cfg.leak), nn.Linear(cfg.mlp_hidden[-1], 1))
 
         def forward(self, c):
             return self.body(c / self.coefficient_scale)
@@ -799,17 +795,21 @@ class VAERegionModel(RegionModel):
         """(N, H, W, 3) patches (uint8, or float in [0, 1]) and (N, V, 3) vertices -> (N, D) raw mu."""
         import torch
 
-        self._check_inputs(patches, vertices)
-        dev = self._device()
-        out = []
         self.net.eval()
         with torch.inference_mode():
-            for i in range(0, len(patches), batch):
-                x = _patches_to_tensor(patches[i : i + batch], dev)
-                v = torch.from_numpy(self.normalise_vertices(vertices[i : i + batch])).to(dev)
-                mu, _ = self.net.encode(x, v)
-                out.append(mu.float().cpu().numpy())
+            out = [self.net.encode(x, v)[0].float().cpu().numpy() for x, v in self._inputs(patches, vertices, batch)]
         return np.concatenate(out).astype(np.float64) if out else np.zeros((0, self.latent_dim))
+
+    def _inputs(self, patches: np.ndarray, vertices: np.ndarray, batch: int):
+        """The network's inputs, ``batch`` frames at a time: ((B, 3, H, W) patches, (B, 3V) normalised
+        vertices) tensors on the network's device, after checking the shapes."""
+        import torch
+
+        self._check_inputs(patches, vertices)
+        dev = self._device()
+        for i in range(0, len(patches), batch):
+            yield (_patches_to_tensor(patches[i : i + batch], dev),
+                   torch.from_numpy(self.normalise_vertices(vertices[i : i + batch])).to(dev))
 
     def fit_whitening(self, patches: np.ndarray, vertices: np.ndarray) -> np.ndarray:
         """Store the affine map that whitens the encoder means of these (training) frames; returns them whitened.
@@ -907,15 +907,13 @@ class VAERegionModel(RegionModel):
         """
         import torch
 
-        self._check_inputs(patches, vertices)
-        if not len(patches):
-            return np.zeros((0, self.latent_dim), np.float32)
         net, dev = self.net, self._device()
         net.eval()
         with torch.no_grad():
-            c = torch.cat([net.coefficients(_patches_to_tensor(patches[i : i + batch], dev),
-                                            torch.from_numpy(self.normalise_vertices(vertices[i : i + batch])).to(dev))
-                           for i in range(0, len(patches), batch)])
+            c = [net.coefficients(x, v) for x, v in self._inputs(patches, vertices, batch)]
+            if not c:
+                return np.zeros((0, self.latent_dim), np.float32)
+            c = torch.cat(c)
             mean = torch.from_numpy(self.latent_mean).to(dev)
             whiten = torch.from_numpy(self.whiten).to(dev)
             unwhiten = torch.from_numpy(self._unwhiten).to(dev)

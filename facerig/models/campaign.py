@@ -400,18 +400,19 @@ def verdicts_figure(rows: list[dict[str, Any]], path: Path) -> Path | None:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    def gap(v: float | None) -> float:
+        return np.nan if v is None else float(v)  # a missing number draws no bar
+
     def value(reg: dict[str, Any], check: str, i: int | None = None) -> float:
         v = reg["checks"][check]["value"]
-        v = v if i is None else v[i]
-        return np.nan if v is None else float(v)
+        return gap(v if i is None else v[i])
 
     labels = [label if reg["judged"] else f"{label} (not judged)" for label, reg in regions]
     x = np.arange(len(regions))
     fig, axes = plt.subplots(3, 1, figsize=(max(6.0, 0.55 * len(regions) + 2), 8.5), sharex=True)
     ax = axes[0]
     ax.bar(x - 0.2, [value(r, "vae_vs_pca") for _, r in regions], 0.4, label="VAE", color="tab:blue")
-    ax.bar(x + 0.2, [np.nan if r["reported"].get("nearest_training_vs_pca") is None
-                     else r["reported"]["nearest_training_vs_pca"] for _, r in regions], 0.4,
+    ax.bar(x + 0.2, [gap(r["reported"].get("nearest_training_vs_pca")) for _, r in regions], 0.4,
            label="nearest training patch", color="tab:gray")
     ax.axhline(VAE_VS_PCA, color="tab:red", ls="--", label=f"limit {VAE_VS_PCA}")
     ax.set_ylabel("val MAE / PCA-20D's")
